@@ -1,0 +1,97 @@
+"""Decoder D: blobs -> 8³ feature volume -> attention -> occupancy at any query point (3.3)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .attention import MLP, Attention
+from .blobs import Blobs
+from .config import CanorConfig
+from .geometry import grid_points, positional_encoding
+from .voxelize import voxelize
+
+
+class DecoderLayer(nn.Module):
+    """Self-attention over grid tokens, cross-attention to the point features, an MLP."""
+
+    def __init__(self, dim: int, n_heads: int, mlp_ratio: int, cross: bool):
+        super().__init__()
+        self.norm_self = nn.LayerNorm(dim)
+        self.self_attn = Attention(dim, n_heads)
+        self.cross = cross
+        if cross:
+            self.norm_cross = nn.LayerNorm(dim)
+            self.norm_context = nn.LayerNorm(dim)
+            self.cross_attn = Attention(dim, n_heads)
+        self.norm_mlp = nn.LayerNorm(dim)
+        self.mlp = MLP(dim, mlp_ratio * dim)
+
+    def forward(self, tokens: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
+        """Shapes: tokens (B, G, C), context (B, N, C) -> (B, G, C)"""
+        tokens = tokens + self.self_attn(self.norm_self(tokens))
+        if self.cross:
+            tokens = tokens + self.cross_attn(self.norm_cross(tokens), self.norm_context(context))
+        return tokens + self.mlp(self.norm_mlp(tokens))
+
+
+class Decoder(nn.Module):
+    def __init__(self, cfg: CanorConfig):
+        super().__init__()
+        self.cfg = cfg
+        d, e = cfg.dim, cfg.pe_dim
+        self.register_buffer("grid", grid_points(cfg.grid_res, cfg.half_extent), persistent=False)
+        # Background blob j = 0: a learned weight (kept positive) and feature, shared by all inputs.
+        self.background_weight_raw = nn.Parameter(torch.tensor(math.log(math.expm1(0.05))))
+        self.background_feature = nn.Parameter(torch.zeros(d))
+        self.augment = MLP(e, d, d)  # W_θ of the augmented blob features
+        self.token_in = nn.Linear(d, d)
+        self.grid_pe = nn.Linear(e, d)
+        self.layers = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.mlp_ratio, cfg.identity_conditioning)
+                                    for _ in range(cfg.decoder_layers))
+        self.norm_tokens = nn.LayerNorm(d)
+        self.query_embed = MLP(e, d, d)
+        self.query_attn = Attention(d, cfg.n_heads)
+        self.norm_query = nn.LayerNorm(d)
+        self.occupancy_head = MLP(d, cfg.mlp_ratio * d, 1)
+
+    @property
+    def background_weight(self) -> torch.Tensor:
+        return F.softplus(self.background_weight_raw)
+
+    def voxelize(self, blobs: Blobs) -> tuple[torch.Tensor, torch.Tensor]:
+        """Shapes: blobs (B, K) -> features F̃_G (B, G, C), summed weights W_G (B, G)"""
+        cfg = self.cfg
+        return voxelize(self.grid, blobs.x, blobs.r, blobs.s, blobs.o, blobs.f,
+                        self.background_weight, self.background_feature,
+                        augment=lambda local: self.augment(positional_encoding(local, cfg.pe_freqs)),
+                        c=cfg.kernel_c)
+
+    def forward(self, blobs: Blobs, features: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """Decode blobs (conditioned on the source's point features) into grid tokens.
+
+        Shapes: blobs (B, K), features F (B, N, C) -> tokens (B, G, C), grid_weights (B, G)
+        """
+        if self.cfg.identity_conditioning and features is None:
+            raise ValueError("this model is identity-conditioned: pass the source's point features")
+        grid_feats, grid_weights = self.voxelize(blobs)  # (B, G, C), (B, G)
+        tokens = self.token_in(grid_feats) + self.grid_pe(positional_encoding(self.grid, self.cfg.pe_freqs))
+        for layer in self.layers:
+            tokens = layer(tokens, features)  # (B, G, C)
+        return {"tokens": self.norm_tokens(tokens), "grid_weights": grid_weights}
+
+    def occupancy(self, tokens: torch.Tensor, queries: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+        """Occupancy logits at arbitrary points, in chunks of at most ``chunk`` queries.
+
+        Shapes: tokens (B, G, C), queries (B, Q, 3) -> logits (B, Q)
+        """
+        kv = self.query_attn.context_kv(tokens)  # shared by every chunk
+        out = []
+        for start in range(0, queries.shape[1], chunk):
+            q = self.query_embed(positional_encoding(queries[:, start:start + chunk], self.cfg.pe_freqs))
+            h = q + self.query_attn(q, kv=kv)  # (B, q, C)
+            out.append(self.occupancy_head(self.norm_query(h)).squeeze(-1))  # (B, q)
+        return torch.cat(out, dim=1)

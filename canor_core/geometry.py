@@ -1,0 +1,59 @@
+"""Small, parameter-free geometry helpers shared by the encoder, voxelizer and meshing."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def positional_encoding(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """γ(p): the point itself, then sin and cos of 2^k·π·p for k = 0..n_freqs-1.
+
+    Shapes: p (..., 3) -> (..., 3 + 6·n_freqs)
+    """
+    freqs = (2.0 ** torch.arange(n_freqs, device=p.device, dtype=p.dtype)) * math.pi  # (L,)
+    angles = p[..., None, :] * freqs[:, None]  # (..., L, 3)
+    angles = angles.flatten(-2)  # (..., 3L)
+    return torch.cat([p, torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+def grid_points(res: int, half_extent: float, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Centers of the res³ cells tiling the cube [-h, h]³, in 'ij' (x-major) order.
+
+    The one grid helper used by the voxelizer, the regularizer's ground truth and meshing
+    alike, so that cell i always means the same place.
+
+    Shapes: -> (res³, 3)
+    """
+    step = 2.0 * half_extent / res
+    axis = -half_extent + step * (torch.arange(res, device=device, dtype=dtype) + 0.5)  # (res,)
+    gx, gy, gz = torch.meshgrid(axis, axis, axis, indexing="ij")
+    return torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)  # (res³, 3)
+
+
+def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices of unit quaternions (w, x, y, z); q need not be normalized.
+
+    Shapes: q (..., 4) -> (..., 3, 3)
+    """
+    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    w, x, y, z = q.unbind(-1)
+    rows = [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]
+    return torch.stack(rows, dim=-1).reshape(*q.shape[:-1], 3, 3)
+
+
+def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product a ⊗ b (apply b, then a). Shapes: (..., 4), (..., 4) -> (..., 4)"""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], dim=-1)

@@ -1,0 +1,335 @@
+"""The public inference API: load a model, rig a shape, re-pose the rig into a mesh.
+
+Two spaces meet here. The network works in a normalized space (the source shape's
+bounding box centered at the origin, its longest side 1). Users work in the object's own
+space: a ``Pose`` (what the Blender add-on's empties show) is in object space, and every
+mesh going in or out is too. ``Normalization`` converts between them and is stored with
+each rig.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+import torch
+import trimesh
+
+from .blobs import Blobs
+from .checkpoint import load_checkpoint
+from .errors import InputError
+from .meshing import extract_mesh
+from .model import CanorModel
+
+MAX_INPUT_POINTS = 50_000_000  # vertices or points; more is not a mesh an artist rigs
+MAX_ABS_COORD = 1e8  # beyond this, float32 coordinates have lost the shape's detail
+RIG_FORMAT_VERSION = 1
+
+ShapeInput = Union[trimesh.Trimesh, np.ndarray, tuple]
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Object space <-> normalized space: p_norm = (p_obj − center) / extent."""
+
+    center: tuple[float, float, float]
+    extent: float
+
+    @classmethod
+    def of_points(cls, points: np.ndarray) -> Normalization:
+        lo, hi = points.min(0), points.max(0)
+        extent = float((hi - lo).max())
+        if not extent > 1e-12 * max(1.0, float(np.abs(points).max())):
+            raise InputError("the shape is degenerate: all its points coincide (zero-size bounding box)")
+        return cls(tuple(float(c) for c in (lo + hi) / 2), extent)
+
+    def to_normalized(self, points: np.ndarray) -> np.ndarray:
+        return (np.asarray(points, np.float64) - np.asarray(self.center)) / self.extent
+
+    def to_object(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(points, np.float64) * self.extent + np.asarray(self.center)
+
+
+@dataclass
+class Pose:
+    """Object-space blob transforms, as an animator edits them.
+
+    Shapes (K blobs): location (K, 3), rotation (K, 4) unit quaternions (w, x, y, z),
+    scale (K, 3) multipliers of the rest radii (ones = unchanged; a single-radius model
+    uses their geometric mean).
+    """
+
+    location: np.ndarray
+    rotation: np.ndarray
+    scale: np.ndarray = None
+
+    def __post_init__(self) -> None:
+        self.location = _finite_array(self.location, "pose location", (-1, 3))
+        K = self.location.shape[0]
+        self.rotation = _finite_array(self.rotation, "pose rotation", (K, 4))
+        norms = np.linalg.norm(self.rotation, axis=1, keepdims=True)
+        if np.any(norms < 1e-8):
+            raise InputError("pose rotation contains a zero quaternion")
+        self.rotation = self.rotation / norms
+        self.scale = np.ones((K, 3)) if self.scale is None else _finite_array(self.scale, "pose scale", (K, 3))
+        if np.any(self.scale <= 0):
+            raise InputError("pose scale must be positive on every axis")
+
+    @property
+    def n_blobs(self) -> int:
+        return self.location.shape[0]
+
+    def to_dict(self) -> dict[str, list]:
+        return {"location": self.location.tolist(), "rotation": self.rotation.tolist(),
+                "scale": self.scale.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Pose:
+        if not isinstance(data, dict) or "location" not in data or "rotation" not in data:
+            raise InputError("a pose needs 'location' and 'rotation' lists (and optionally 'scale')")
+        return cls(data["location"], data["rotation"], data.get("scale"))
+
+
+@dataclass
+class Rig:
+    """A rigged shape: its blobs, its surface samples and its normalization.
+
+    Everything the decoder needs to reproduce the identity can be rebuilt from
+    ``to_dict()`` (plain JSON), given the same checkpoint.
+    """
+
+    blobs: Blobs  # (1, K), normalized space: the rest pose and the identity
+    points: np.ndarray  # (N, 3) float32 surface samples, normalized space
+    normalization: Normalization
+    model_id: str  # fingerprint of the checkpoint that encoded it
+    seed: int = 0
+    _features: torch.Tensor | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def n_blobs(self) -> int:
+        return self.blobs.n_blobs
+
+    def rest_pose(self) -> Pose:
+        """The encoded pose, in object space."""
+        b = self.blobs.to_numpy()
+        n = self.normalization
+        return Pose(n.to_object(b["x"][0]), b["r"][0], np.ones((self.n_blobs, 3)))
+
+    def radii(self) -> np.ndarray:
+        """Rest radii in object space, (K, 3) (a single radius repeated on each axis)."""
+        s = self.blobs.to_numpy()["s"][0].astype(np.float64) * self.normalization.extent
+        return np.broadcast_to(s, (self.n_blobs, 3)).copy()
+
+    def opacity(self) -> np.ndarray:
+        return self.blobs.to_numpy()["o"][0].astype(np.float64)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format_version": RIG_FORMAT_VERSION, "model_id": self.model_id, "seed": self.seed,
+                "normalization": {"center": list(self.normalization.center),
+                                  "extent": self.normalization.extent},
+                "blobs": self.blobs.to_dict(), "points": self.points.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Rig:
+        try:
+            if data["format_version"] > RIG_FORMAT_VERSION:
+                raise InputError(f"rig format {data['format_version']} is newer than this canor_core")
+            norm = Normalization(tuple(float(c) for c in data["normalization"]["center"]),
+                                 float(data["normalization"]["extent"]))
+            points = _finite_array(data["points"], "rig points", (-1, 3)).astype(np.float32)
+            return cls(Blobs.from_dict(data["blobs"]), points, norm, str(data["model_id"]),
+                       int(data.get("seed", 0)))
+        except (KeyError, TypeError) as exc:
+            raise InputError(f"rig data is incomplete or malformed ({exc!r})") from None
+
+
+def _finite_array(values: Any, what: str, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        array = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} is not a numeric array") from None
+    if array.ndim != 2 or (shape[0] != -1 and array.shape[0] != shape[0]) or array.shape[1] != shape[1]:
+        want = f"({'N' if shape[0] == -1 else shape[0]}, {shape[1]})"
+        raise InputError(f"{what} has shape {array.shape}, expected {want}")
+    if not np.all(np.isfinite(array)):
+        raise InputError(f"{what} contains NaN or infinite values")
+    return array
+
+
+def _as_vertices_faces(shape: ShapeInput) -> tuple[np.ndarray, np.ndarray | None]:
+    if isinstance(shape, trimesh.Trimesh):
+        return np.asarray(shape.vertices, np.float64), np.asarray(shape.faces, np.int64)
+    if isinstance(shape, tuple) and len(shape) == 2:
+        vertices, faces = shape
+        return np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    if isinstance(shape, (np.ndarray, list, torch.Tensor)):
+        return np.asarray(shape, np.float64), None
+    raise InputError(f"cannot rig a {type(shape).__name__}: pass a trimesh.Trimesh, "
+                     "a (vertices, faces) pair or an (N, 3) point cloud")
+
+
+def surface_samples(shape: ShapeInput, n: int, seed: int) -> np.ndarray:
+    """n points on a mesh's surface (area-weighted) or drawn from a point cloud; seeded.
+
+    Validates the input: clear ``InputError`` for empty, NaN, degenerate or huge shapes.
+    Shapes: -> (n, 3) float64, object space
+    """
+    vertices, faces = _as_vertices_faces(shape)
+    if vertices.size == 0:
+        raise InputError("the shape is empty: it has no vertices or points")
+    if vertices.shape[0] > MAX_INPUT_POINTS:
+        raise InputError(f"the shape has {vertices.shape[0]:,} points; more than {MAX_INPUT_POINTS:,} "
+                         "is not supported (decimate it first)")
+    vertices = _finite_array(vertices, "the shape's vertices", (-1, 3))
+    if np.abs(vertices).max() > MAX_ABS_COORD:
+        raise InputError(f"the shape's coordinates reach {np.abs(vertices).max():.3g}; "
+                         f"beyond {MAX_ABS_COORD:.0e} they are not a usable mesh (check the units)")
+    rng = np.random.default_rng(seed)
+    if faces is None or faces.size == 0:
+        return vertices[rng.choice(vertices.shape[0], n, replace=vertices.shape[0] < n)]
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= vertices.shape[0]:
+        raise InputError("the mesh's faces must be triangles indexing its vertices")
+    tri = vertices[faces]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = area.sum()
+    if not total > 0:
+        raise InputError("the mesh is degenerate: its faces have zero total area")
+    face = rng.choice(len(area), n, p=area / total)
+    u, v = rng.random((2, n))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    t = tri[face]
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise InputError("device 'cuda' was requested but no CUDA GPU is available; use 'cpu'")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise InputError("device 'mps' was requested but Metal is not available; use 'cpu'")
+    return device
+
+
+class Rigger:
+    """A loaded CANOR model with the operations the add-on and scripts need.
+
+    >>> rigger = Rigger.load("quadruped.safetensors")
+    >>> rig = rigger.rig(mesh)                       # mesh: trimesh.Trimesh in object space
+    >>> pose = rig.rest_pose(); pose.location[3] += (0, 0, 0.1)
+    >>> reposed = rigger.repose(rig, pose)           # trimesh.Trimesh in object space
+    """
+
+    def __init__(self, model: CanorModel, metadata: dict | None = None, model_id: str = "unsaved",
+                 device: str | torch.device = "cpu"):
+        self.device = resolve_device(device)
+        self.model = model.to(self.device).eval()
+        self.metadata = metadata or {}
+        self.model_id = model_id
+        self.cfg = model.cfg
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> Rigger:
+        """Load a checkpoint file (CPU by default; 'cuda' or 'mps' when asked)."""
+        path = Path(path)
+        device = resolve_device(device)
+        model, metadata = load_checkpoint(path, device)
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+        return cls(model, metadata, model_id=digest, device=device)
+
+    @torch.no_grad()
+    def rig(self, shape: ShapeInput, seed: int = 0) -> Rig:
+        """Encode a mesh or point cloud (object space) into a rig. Same input + seed: same rig."""
+        samples = surface_samples(shape, self.cfg.n_points, seed)
+        norm = Normalization.of_points(np.asarray(_as_vertices_faces(shape)[0], np.float64))
+        points = norm.to_normalized(samples).astype(np.float32)
+        enc = self.model.encode(torch.from_numpy(points)[None].to(self.device))
+        rig = Rig(enc["blobs"].detach().cpu(), points, norm, self.model_id, seed)
+        rig._features = enc["features"]
+        return rig
+
+    @torch.no_grad()
+    def pose_of(self, shape: ShapeInput, rig: Rig, seed: int = 0) -> Pose:
+        """The pose of another shape of the rig's identity (e.g. a later frame), in object
+        space, normalized like the rig so that motion is kept."""
+        samples = surface_samples(shape, self.cfg.n_points, seed)
+        points = rig.normalization.to_normalized(samples).astype(np.float32)
+        blobs = self.model.encode(torch.from_numpy(points)[None].to(self.device))["blobs"]
+        b = blobs.to_numpy()
+        return Pose(rig.normalization.to_object(b["x"][0]), b["r"][0])
+
+    def _check_rig(self, rig: Rig) -> None:
+        if rig.model_id != self.model_id:
+            raise InputError(f"this rig was made by model {rig.model_id}, not by the loaded model "
+                             f"{self.model_id}; rig the mesh again with this model")
+        if rig.n_blobs != self.cfg.n_blobs:
+            raise InputError(f"the rig has {rig.n_blobs} blobs, the model {self.cfg.n_blobs}")
+
+    def features(self, rig: Rig) -> torch.Tensor:
+        """The rig's point features F (cached; recomputed from its points after a reload)."""
+        if rig._features is None or rig._features.device != self.device:
+            with torch.no_grad():
+                points = torch.from_numpy(np.ascontiguousarray(rig.points, np.float32))[None].to(self.device)
+                rig._features = self.model.encode(points)["features"]
+        return rig._features
+
+    def posed_blobs(self, rig: Rig, pose: Pose | None = None) -> Blobs:
+        """The rig's identity with a pose (object space) applied; the rest pose when None."""
+        blobs = rig.blobs.to(self.device)
+        if pose is None:
+            return blobs
+        if pose.n_blobs != rig.n_blobs:
+            raise InputError(f"the pose has {pose.n_blobs} blobs, the rig {rig.n_blobs}")
+        n = rig.normalization
+        x = torch.as_tensor(n.to_normalized(pose.location), dtype=torch.float32, device=self.device)[None]
+        r = torch.as_tensor(pose.rotation, dtype=torch.float32, device=self.device)[None]
+        scale = torch.as_tensor(pose.scale, dtype=torch.float32, device=self.device)[None]  # (1, K, 3)
+        if blobs.s.shape[-1] == 1:
+            scale = scale.log().mean(-1, keepdim=True).exp()  # geometric mean, (1, K, 1)
+        return Blobs(x=x, r=r, s=blobs.s * scale, o=blobs.o, f=blobs.f)
+
+    @torch.no_grad()
+    def decode(self, rig: Rig, pose: Pose | None = None) -> torch.Tensor:
+        """Decoded grid tokens for a pose; reuse them for many occupancy queries.
+
+        Shapes: -> (1, G, C)
+        """
+        self._check_rig(rig)
+        return self.model.decode(self.posed_blobs(rig, pose), self.features(rig))["tokens"]
+
+    @torch.no_grad()
+    def occupancy(self, rig: Rig, points: np.ndarray, pose: Pose | None = None,
+                  tokens: torch.Tensor | None = None) -> np.ndarray:
+        """Occupancy probabilities at object-space points. Shapes: (Q, 3) -> (Q,)"""
+        tokens = self.decode(rig, pose) if tokens is None else tokens
+        q = torch.as_tensor(rig.normalization.to_normalized(_finite_array(points, "query points", (-1, 3))),
+                            dtype=torch.float32, device=self.device)[None]
+        return torch.sigmoid(self.model.occupancy(tokens, q))[0].cpu().numpy()
+
+    @torch.no_grad()
+    def repose(self, rig: Rig, pose: Pose | None = None, resolution: int = 128,
+               method: str = "coarse_to_fine", bound: float | None = None) -> trimesh.Trimesh:
+        """The rig's shape in a new pose, as a marching-cubes mesh in object space.
+
+        ``bound`` (normalized units, default the decoder's half-extent) is the half-side of
+        the meshed cube. An empty mesh means the decoder saw no surface in that pose.
+        """
+        tokens = self.decode(rig, pose)
+        mesh, _ = extract_mesh(self.field(tokens), resolution, bound or self.cfg.half_extent, method)
+        mesh.vertices = rig.normalization.to_object(mesh.vertices)
+        return mesh
+
+    def field(self, tokens: torch.Tensor):
+        """Occupancy logits of decoded tokens as a function of normalized points (Q, 3)."""
+        def logits(points: torch.Tensor) -> torch.Tensor:
+            return self.model.occupancy(tokens, points.to(self.device)[None])[0]
+        return logits
+
+
+def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Rigger:
+    """Load a checkpoint into a ``Rigger`` (see ``Rigger.load``)."""
+    return Rigger.load(path, device)

@@ -1,0 +1,124 @@
+"""Occupancy on a lattice, dense or coarse-to-fine, and marching cubes to a trimesh mesh.
+
+Coarse-to-fine: evaluate a coarse lattice, then at each finer level evaluate only the
+points of cells whose corners disagree about inside/outside (dilated by one cell); every
+other point takes the trilinear interpolation of the level above. Every cell with a sign
+change at the final level then has exact corner values, so marching cubes returns the
+same mesh as a dense evaluation, for a fraction of the queries.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import trimesh
+from skimage.measure import marching_cubes
+
+from .errors import InputError
+
+# Occupancy logits: the surface is the 0.5 probability level, logit 0.
+LEVEL = 0.0
+MAX_RESOLUTION = 1024
+
+Field = Callable[[torch.Tensor], torch.Tensor]  # points (Q, 3) -> logits (Q,)
+
+
+@dataclass
+class LatticeResult:
+    values: np.ndarray  # (R+1, R+1, R+1) logits, 'ij' order
+    bound: float  # the lattice spans [-bound, bound]³
+    n_queries: int  # occupancy queries made
+
+
+def lattice_axis(res: int, bound: float) -> torch.Tensor:
+    return torch.linspace(-bound, bound, res + 1, dtype=torch.float32)
+
+
+def _points_of(index: torch.Tensor, res: int, bound: float) -> torch.Tensor:
+    """Coordinates of lattice points given by integer indices. Shapes: (Q, 3) -> (Q, 3)"""
+    return index.to(torch.float32) * (2.0 * bound / res) - bound
+
+
+def _evaluate(field: Field, points: torch.Tensor, chunk: int) -> torch.Tensor:
+    out = [field(points[i:i + chunk]).float().cpu() for i in range(0, points.shape[0], chunk)]
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+def _check_resolution(res: int) -> None:
+    if not isinstance(res, int) or isinstance(res, bool) or not 2 <= res <= MAX_RESOLUTION:
+        raise InputError(f"mesh resolution must be an integer in [2, {MAX_RESOLUTION}], got {res!r}")
+
+
+def dense_lattice(field: Field, res: int, bound: float, chunk: int = 65536) -> LatticeResult:
+    """Occupancy logits at every point of a (res+1)³ lattice over [-bound, bound]³."""
+    _check_resolution(res)
+    axis = lattice_axis(res, bound)
+    pts = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)  # (P, 3)
+    values = _evaluate(field, pts, chunk).reshape(res + 1, res + 1, res + 1)
+    return LatticeResult(values.numpy(), bound, pts.shape[0])
+
+
+def coarse_to_fine_lattice(field: Field, res: int, bound: float, coarse_res: int | None = None,
+                           chunk: int = 65536) -> LatticeResult:
+    """The same lattice as ``dense_lattice``, refining only cells near the surface.
+
+    ``coarse_res`` (default res / 4, at least 8) must divide ``res`` by a power of two.
+    """
+    _check_resolution(res)
+    r = coarse_res or max(8, res // 4)
+    if r > res or res % r or (res // r) & (res // r - 1):
+        raise InputError(f"coarse resolution {r} must divide resolution {res} by a power of two")
+    dense = dense_lattice(field, r, bound, chunk)
+    values = torch.from_numpy(dense.values)  # (r+1)³
+    exact = torch.ones_like(values, dtype=torch.bool)
+    n_queries = dense.n_queries
+    while r < res:
+        inside = (values > LEVEL).float()[None, None]  # (1, 1, r+1, r+1, r+1)
+        any_in = F.max_pool3d(inside, 2, stride=1)  # (1, 1, r, r, r) per cell
+        all_in = -F.max_pool3d(-inside, 2, stride=1)
+        crossing = (any_in != all_in).float()  # cells the surface passes through
+        marked = F.max_pool3d(crossing, 3, stride=1, padding=1)  # dilate by one cell
+        # Fine points covered by a marked cell (cell i covers fine points 2i .. 2i+2).
+        marked_up = F.interpolate(marked, scale_factor=2, mode="nearest")  # (1, 1, 2r, 2r, 2r)
+        cover = F.max_pool3d(F.pad(marked_up, (1, 1, 1, 1, 1, 1)), 2, stride=1)[0, 0] > 0  # (2r+1)³
+        values = F.interpolate(values[None, None], size=(2 * r + 1,) * 3, mode="trilinear",
+                               align_corners=True)[0, 0]
+        fine_exact = torch.zeros_like(values, dtype=torch.bool)
+        fine_exact[::2, ::2, ::2] = exact
+        todo = cover & ~fine_exact
+        index = todo.nonzero()  # (Q, 3)
+        r *= 2
+        if index.shape[0]:
+            values[todo] = _evaluate(field, _points_of(index, r, bound), chunk)
+            n_queries += index.shape[0]
+        exact = fine_exact | todo
+    return LatticeResult(values.numpy(), bound, n_queries)
+
+
+def lattice_to_mesh(lattice: LatticeResult) -> trimesh.Trimesh:
+    """Marching cubes of the 0.5 occupancy level; an empty mesh when there is no surface."""
+    values = lattice.values
+    if not (values.max() > LEVEL and values.min() < LEVEL):
+        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
+    res = values.shape[0] - 1
+    step = 2.0 * lattice.bound / res
+    verts, faces, _, _ = marching_cubes(values, level=LEVEL, spacing=(step, step, step),
+                                        gradient_direction="ascent")
+    # 'ascent' keeps faces counter-clockwise seen from outside for inside-positive fields.
+    return trimesh.Trimesh(verts - lattice.bound, faces, process=False)
+
+
+def extract_mesh(field: Field, res: int = 128, bound: float = 1.0, method: str = "coarse_to_fine",
+                 chunk: int = 65536) -> tuple[trimesh.Trimesh, int]:
+    """Mesh of a field's 0.5 level over [-bound, bound]³; returns (mesh, queries made)."""
+    if method == "coarse_to_fine":
+        lattice = coarse_to_fine_lattice(field, res, bound, chunk=chunk)
+    elif method == "dense":
+        lattice = dense_lattice(field, res, bound, chunk)
+    else:
+        raise InputError(f"meshing method must be 'coarse_to_fine' or 'dense', got {method!r}")
+    return lattice_to_mesh(lattice), lattice.n_queries

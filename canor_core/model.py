@@ -1,0 +1,52 @@
+"""CanorModel: the encoder and decoder together, with the paper's training forward pass."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .blobs import Blobs
+from .config import CanorConfig
+from .decoder import Decoder
+from .encoder import Encoder
+
+
+class CanorModel(nn.Module):
+    """``encode(points)`` -> blobs + features; ``decode(blobs, features)`` -> grid tokens;
+    ``occupancy(tokens, queries)`` -> logits. Training and meshing share this one path."""
+
+    def __init__(self, cfg: CanorConfig | None = None):
+        super().__init__()
+        self.cfg = cfg or CanorConfig()
+        self.encoder = Encoder(self.cfg)
+        self.decoder = Decoder(self.cfg)
+
+    def encode(self, points: torch.Tensor) -> dict:
+        """Shapes: points (B, N, 3) -> {"blobs": Blobs (B, K), "features": (B, N, C), "attention": (B, K, N)}"""
+        if points.dim() != 3 or points.shape[-1] != 3:
+            raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
+        return self.encoder(points)
+
+    def decode(self, blobs: Blobs, features: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        return self.decoder(blobs, features if self.cfg.identity_conditioning else None)
+
+    def occupancy(self, tokens: torch.Tensor, queries: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+        return self.decoder.occupancy(tokens, queries, chunk)
+
+    def forward(self, source: torch.Tensor, target: torch.Tensor, queries: torch.Tensor) -> dict:
+        """The training tuple: identity (s, o, f) and point features from the source frame M,
+        pose (x, r) from the target frame M'; occupancy of M' at the queries.
+
+        Shapes: source (B, N, 3), target (B, N, 3), queries (B, Q, 3)
+            -> logits (B, Q), grid_weights (B, G), blobs (B, K), source/target encodings
+        """
+        src = self.encode(source)
+        tgt = src if target is source else self.encode(target)
+        blobs = Blobs.combine(pose_of=tgt["blobs"], identity_of=src["blobs"])
+        decoded = self.decode(blobs, src["features"])
+        logits = self.occupancy(decoded["tokens"], queries)
+        return {"logits": logits, "grid_weights": decoded["grid_weights"], "blobs": blobs,
+                "source": src, "target": tgt}
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
