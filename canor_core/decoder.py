@@ -46,8 +46,13 @@ class Decoder(nn.Module):
         self.register_buffer("grid", grid_points(cfg.grid_res, cfg.half_extent), persistent=False)
         # Background blob j = 0: a learned weight (kept positive) and feature, shared by all inputs.
         self.background_weight_raw = nn.Parameter(torch.tensor(math.log(math.expm1(0.05))))
-        self.background_feature = nn.Parameter(torch.zeros(d))
+        # A distinct (not zero) feature, so empty space reads differently from any blob at once.
+        self.background_feature = nn.Parameter(torch.randn(d))
         self.augment = MLP(e, d, d)  # W_θ of the augmented blob features
+        # Splatted features are a weight-normalized blend whose scale varies over orders of
+        # magnitude between cells; normalizing each cell keeps the blobs' signal on par with
+        # the grid's positional encoding, or the decoder learns to ignore the blobs.
+        self.norm_grid = nn.LayerNorm(d)
         self.token_in = nn.Linear(d, d)
         self.grid_pe = nn.Linear(e, d)
         self.layers = nn.ModuleList(DecoderLayer(d, cfg.n_heads, cfg.mlp_ratio, cfg.identity_conditioning)
@@ -78,7 +83,7 @@ class Decoder(nn.Module):
         if self.cfg.identity_conditioning and features is None:
             raise ValueError("this model is identity-conditioned: pass the source's point features")
         grid_feats, grid_weights = self.voxelize(blobs)  # (B, G, C), (B, G)
-        tokens = self.token_in(grid_feats) + self.grid_pe(positional_encoding(self.grid, self.cfg.pe_freqs))
+        tokens = self.token_in(self.norm_grid(grid_feats)) + self.grid_pe(positional_encoding(self.grid, self.cfg.pe_freqs))
         for layer in self.layers:
             tokens = layer(tokens, features)  # (B, G, C)
         return {"tokens": self.norm_tokens(tokens), "grid_weights": grid_weights}

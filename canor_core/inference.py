@@ -248,7 +248,7 @@ class Rigger:
         norm = Normalization.of_points(np.asarray(_as_vertices_faces(shape)[0], np.float64))
         points = norm.to_normalized(samples).astype(np.float32)
         enc = self.model.encode(torch.from_numpy(points)[None].to(self.device))
-        rig = Rig(enc["blobs"].detach().cpu(), points, norm, self.model_id, seed)
+        rig = Rig(enc["blobs"].detach().to("cpu"), points, norm, self.model_id, seed)
         rig._features = enc["features"]
         return rig
 

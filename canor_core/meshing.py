@@ -34,13 +34,13 @@ class LatticeResult:
     n_queries: int  # occupancy queries made
 
 
-def lattice_axis(res: int, bound: float) -> torch.Tensor:
-    return torch.linspace(-bound, bound, res + 1, dtype=torch.float32)
-
-
 def _points_of(index: torch.Tensor, res: int, bound: float) -> torch.Tensor:
-    """Coordinates of lattice points given by integer indices. Shapes: (Q, 3) -> (Q, 3)"""
-    return index.to(torch.float32) * (2.0 * bound / res) - bound
+    """Coordinates of lattice points given by integer indices; the one formula both the dense
+    and the coarse-to-fine evaluation use, so that they query bit-identical points.
+
+    Shapes: (Q, 3) -> (Q, 3)
+    """
+    return index.to(torch.float32) / res * (2.0 * bound) - bound  # i/r is exact across levels
 
 
 def _evaluate(field: Field, points: torch.Tensor, chunk: int) -> torch.Tensor:
@@ -56,8 +56,9 @@ def _check_resolution(res: int) -> None:
 def dense_lattice(field: Field, res: int, bound: float, chunk: int = 65536) -> LatticeResult:
     """Occupancy logits at every point of a (res+1)³ lattice over [-bound, bound]³."""
     _check_resolution(res)
-    axis = lattice_axis(res, bound)
-    pts = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)  # (P, 3)
+    axis = torch.arange(res + 1)
+    index = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)  # (P, 3)
+    pts = _points_of(index, res, bound)
     values = _evaluate(field, pts, chunk).reshape(res + 1, res + 1, res + 1)
     return LatticeResult(values.numpy(), bound, pts.shape[0])
 

@@ -1,0 +1,134 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from canor_core import InputError, Pose, Rig, Rigger, save_checkpoint
+from canor_core.inference import surface_samples
+from canor_core.shapes import toy_quadruped_sdf
+
+
+@pytest.fixture(scope="module")
+def rigger(fitted, tmp_path_factory):
+    model, _ = fitted
+    path = save_checkpoint(tmp_path_factory.mktemp("ckpt") / "toy.safetensors", model, {"category": "toy"})
+    return Rigger.load(path)
+
+
+def iou_with_toy(rigger, rig, pose=None, toy_pose=(0.0, 0.0), n=20000, seed=0) -> float:
+    """Volumetric IoU of the decoded occupancy against the toy's, in object space."""
+    pts = np.random.default_rng(seed).uniform(-0.6, 0.6, (n, 3))
+    truth = toy_quadruped_sdf(torch.tensor(pts), phase=toy_pose[0], neck_lift=toy_pose[1]).numpy() < 0
+    pred = rigger.occupancy(rig, pts, pose) > 0.5
+    return (truth & pred).sum() / (truth | pred).sum()
+
+
+def test_rig_and_repose_reproduce_the_fitted_shape(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh, seed=0)
+    assert rig.n_blobs == rigger.cfg.n_blobs
+    mesh = rigger.repose(rig, resolution=64)
+    assert len(mesh.faces) > 100 and mesh.is_watertight
+    assert iou_with_toy(rigger, rig) > 0.6
+
+
+def test_blob_centers_sit_on_the_shape(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh)
+    centers = rig.rest_pose().location
+    dist = np.linalg.norm(centers[:, None] - surface_samples(toy_mesh, 4000, 1)[None], axis=-1).min(1)
+    assert dist.max() < 2 * rigger.cfg.init_radius
+
+
+def test_same_input_and_seed_give_the_same_rig_and_mesh(rigger, toy_mesh):
+    a, b = rigger.rig(toy_mesh, seed=3), rigger.rig(toy_mesh, seed=3)
+    assert np.array_equal(a.points, b.points)
+    assert torch.equal(a.blobs.x, b.blobs.x) and torch.equal(a.blobs.f, b.blobs.f)
+    ma, mb = rigger.repose(a, resolution=32), rigger.repose(b, resolution=32)
+    assert np.array_equal(ma.vertices, mb.vertices)
+    assert not np.array_equal(rigger.rig(toy_mesh, seed=4).points, a.points)
+
+
+def test_rig_survives_a_json_round_trip(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh)
+    again = Rig.from_dict(json.loads(json.dumps(rig.to_dict())))
+    assert again._features is None  # recomputed from the stored points
+    ma, mb = rigger.repose(rig, resolution=32), rigger.repose(again, resolution=32)
+    assert ma.vertices.shape == mb.vertices.shape
+    assert np.abs(ma.vertices - mb.vertices).max() < 1e-5
+
+
+def test_object_space_in_and_out(rigger, toy_mesh):
+    moved = toy_mesh.copy()
+    moved.apply_scale(10.0)
+    moved.apply_translation([5.0, -2.0, 1.0])
+    base, big = rigger.rig(toy_mesh), rigger.rig(moved)
+    assert np.allclose(big.rest_pose().location, base.rest_pose().location * 10 + [5, -2, 1], atol=1e-3)
+    assert np.allclose(big.radii(), base.radii() * 10, rtol=1e-4)
+    a, b = rigger.repose(base, resolution=32), rigger.repose(big, resolution=32)
+    assert np.allclose(b.bounds, a.bounds * 10 + [5, -2, 1], atol=1e-2)
+
+
+def test_moving_a_blob_changes_the_shape_near_it(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh)
+    rest = rig.rest_pose()
+    probe = np.random.default_rng(0).uniform(-0.6, 0.6, (20000, 3))
+    before = rigger.occupancy(rig, probe)
+    for k in range(rig.n_blobs):
+        pose = rig.rest_pose()
+        pose.location[k] += [0.0, 0.0, 0.15]
+        change = np.abs(rigger.occupancy(rig, probe, pose) - before)
+        dist = np.minimum(np.linalg.norm(probe - rest.location[k], axis=1),
+                          np.linalg.norm(probe - pose.location[k], axis=1))
+        near, far = change[dist < 0.25].mean(), change[dist > 0.5].mean()
+        assert near > 1e-4 and near > 5 * far, (k, near, far)  # local influence
+
+
+def test_scaling_a_blob_changes_its_radius(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh)
+    pose = rig.rest_pose()
+    pose.scale[0] = 2.0
+    blobs = rigger.posed_blobs(rig, pose)
+    assert torch.allclose(blobs.s[0, 0], rig.blobs.s[0, 0] * 2.0)
+    assert torch.equal(blobs.s[0, 1:], rig.blobs.s[0, 1:])
+
+
+def test_pose_of_the_same_shape_is_the_rest_pose(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh, seed=0)
+    pose = rigger.pose_of(toy_mesh, rig, seed=0)
+    assert np.allclose(pose.location, rig.rest_pose().location, atol=1e-5)
+    assert Pose.from_dict(json.loads(json.dumps(pose.to_dict()))).n_blobs == rig.n_blobs
+
+
+@pytest.mark.parametrize("shape, message", [
+    (np.zeros((0, 3)), "empty"),
+    (np.full((10, 3), np.nan), "NaN"),
+    (np.ones((10, 3)), "degenerate"),
+    (np.random.default_rng(0).random((10, 3)) * 1e12, "coordinates"),
+    ((np.eye(3), np.array([[0, 1, 5]])), "faces"),
+    ((np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]), np.array([[0, 1, 2]])), "zero total area"),
+    (np.zeros((5, 2)), "shape"),
+    ("mesh.obj", "cannot rig"),
+])
+def test_bad_input_gives_a_clear_error(rigger, shape, message):
+    with pytest.raises(InputError, match=message):
+        rigger.rig(shape)
+
+
+def test_bad_poses_and_foreign_rigs_are_rejected(rigger, toy_mesh, cfg):
+    rig = rigger.rig(toy_mesh)
+    with pytest.raises(InputError, match="blobs"):
+        rigger.repose(rig, Pose(np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1))))
+    with pytest.raises(InputError, match="zero quaternion"):
+        Pose(np.zeros((2, 3)), np.zeros((2, 4)))
+    with pytest.raises(InputError, match="positive"):
+        Pose(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [[1.0, 0.0, 1.0]])
+    other = Rigger(rigger.model, model_id="another")
+    with pytest.raises(InputError, match="rig the mesh again"):
+        other.repose(rig)
+
+
+def test_unavailable_device_is_a_clear_error(rigger):
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    with pytest.raises(InputError, match="cuda"):
+        Rigger(rigger.model, device="cuda")

@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+import torch
+
+from canor_core import InputError
+from canor_core.meshing import coarse_to_fine_lattice, dense_lattice, extract_mesh, lattice_to_mesh
+from canor_core.shapes import sphere_sdf, toy_quadruped_sdf
+
+
+def sphere_logits(radius=0.5, center=(0.1, -0.05, 0.0)):
+    return lambda p: -20.0 * sphere_sdf(p, radius, center)
+
+
+@pytest.mark.parametrize("method", ["dense", "coarse_to_fine"])
+def test_marching_cubes_recovers_sphere_radius(method):
+    mesh, _ = extract_mesh(sphere_logits(), res=64, bound=1.0, method=method)
+    center = np.array([0.1, -0.05, 0.0])
+    radii = np.linalg.norm(mesh.vertices - center, axis=1)
+    assert abs(radii.mean() - 0.5) < 2e-3 and radii.std() < 2e-3
+    assert mesh.is_watertight and mesh.volume > 0  # closed, outward-facing
+    assert abs(mesh.volume - 4 / 3 * np.pi * 0.125) / (4 / 3 * np.pi * 0.125) < 0.01
+
+
+@pytest.mark.parametrize("field, res, saving", [(sphere_logits(), 64, 3), (sphere_logits(0.2), 128, 5),
+                                                (lambda p: -40.0 * toy_quadruped_sdf(p), 128, 5)])
+def test_coarse_to_fine_equals_dense(field, res, saving):
+    coarse = coarse_to_fine_lattice(field, res, 0.75)
+    dense = dense_lattice(field, res, 0.75)
+    a, b = lattice_to_mesh(coarse), lattice_to_mesh(dense)
+    assert a.vertices.shape == b.vertices.shape and np.array_equal(a.faces, b.faces)
+    # Values agree to float32 rounding (a batch of another size may round differently).
+    assert np.abs(a.vertices - b.vertices).max() < 1e-5
+    assert coarse.n_queries * saving < dense.n_queries
+
+
+def test_coarse_to_fine_refines_exactly_near_the_surface():
+    field = sphere_logits()
+    coarse = coarse_to_fine_lattice(field, 64, 1.0)
+    dense = dense_lattice(field, 64, 1.0)
+    crossing = np.abs(dense.values) < 20.0 * (2.0 / 64)  # within one cell of the surface
+    assert np.allclose(coarse.values[crossing], dense.values[crossing], rtol=0, atol=1e-5)
+    # Elsewhere interpolated values keep the right side of the surface.
+    assert np.array_equal(coarse.values > 0, dense.values > 0)
+
+
+def test_queries_are_evaluated_in_bounded_chunks():
+    sizes = []
+
+    def field(p):
+        sizes.append(p.shape[0])
+        return -20.0 * sphere_sdf(p, 0.5)
+
+    coarse_to_fine_lattice(field, 64, 1.0, chunk=1000)
+    assert max(sizes) <= 1000
+
+
+def test_empty_field_gives_an_empty_mesh_and_bad_resolution_is_rejected():
+    mesh, _ = extract_mesh(lambda p: -torch.ones(p.shape[0]), res=16, bound=1.0)
+    assert len(mesh.vertices) == 0
+    with pytest.raises(InputError, match="resolution"):
+        extract_mesh(sphere_logits(), res=0)
+    with pytest.raises(InputError, match="power of two"):
+        coarse_to_fine_lattice(sphere_logits(), 96, 1.0, coarse_res=40)
+    with pytest.raises(InputError, match="method"):
+        extract_mesh(sphere_logits(), res=16, method="fast")

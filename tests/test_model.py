@@ -1,0 +1,92 @@
+import torch
+
+from canor_core import Blobs, CanorModel
+
+from .conftest import fit_toy
+
+
+def test_shapes_at_every_stage(model, cfg):
+    B, N, Q = 2, cfg.n_points, 100
+    points = torch.rand(B, N, 3) - 0.5
+    with torch.no_grad():
+        enc = model.encode(points)
+        blobs = enc["blobs"]
+        K, C = cfg.n_blobs, cfg.dim
+        assert enc["features"].shape == (B, N, C)
+        assert enc["attention"].shape == (B, K, N)
+        assert torch.allclose(enc["attention"].sum(-1), torch.ones(B, K))  # softmax over points
+        assert (blobs.x.shape, blobs.r.shape, blobs.s.shape, blobs.o.shape, blobs.f.shape) == (
+            (B, K, 3), (B, K, 4), (B, K, 1), (B, K), (B, K, C))
+        assert torch.allclose(blobs.r.norm(dim=-1), torch.ones(B, K), atol=1e-5)
+        assert (blobs.s > 0).all() and (blobs.o >= 0).all() and (blobs.o <= 1).all()
+        dec = model.decode(blobs, enc["features"])
+        G = cfg.grid_res ** 3
+        assert dec["tokens"].shape == (B, G, C) and dec["grid_weights"].shape == (B, G)
+        logits = model.occupancy(dec["tokens"], torch.rand(B, Q, 3), chunk=37)
+        assert logits.shape == (B, Q) and torch.isfinite(logits).all()
+
+
+def test_occupancy_chunking_is_exact(model, cfg):
+    points = torch.rand(1, cfg.n_points, 3) - 0.5
+    queries = torch.rand(1, 200, 3) - 0.5
+    with torch.no_grad():
+        enc = model.encode(points)
+        tokens = model.decode(enc["blobs"], enc["features"])["tokens"]
+        assert torch.allclose(model.occupancy(tokens, queries, chunk=13),
+                              model.occupancy(tokens, queries, chunk=200), atol=1e-5)
+
+
+def test_blob_centers_are_grounded_on_their_part(model, cfg):
+    points = torch.rand(1, cfg.n_points, 3) - 0.5
+    points[..., 0] *= 2  # an elongated cloud: blobs must not all sit at the middle
+    with torch.no_grad():
+        enc = model.encode(points)
+    x, W = enc["blobs"].x[0], enc["attention"][0]
+    centroid = W @ points[0]  # where each token attends
+    assert ((x - centroid).norm(dim=-1) <= cfg.init_radius * 3 ** 0.5 + 1e-6).all()
+
+
+def test_forward_takes_pose_from_target_and_identity_from_source(model, cfg):
+    src = torch.rand(1, cfg.n_points, 3) - 0.5
+    tgt = src + torch.tensor([0.1, 0.0, 0.0])
+    with torch.no_grad():
+        out = model(src, tgt, torch.rand(1, 10, 3))
+        s_enc, t_enc = model.encode(src), model.encode(tgt)
+    assert torch.allclose(out["blobs"].x, t_enc["blobs"].x, atol=1e-6)
+    assert torch.allclose(out["blobs"].f, s_enc["blobs"].f, atol=1e-6)
+    assert not torch.allclose(out["blobs"].x, s_enc["blobs"].x)
+
+
+def test_identity_conditioning_can_be_switched_off(cfg):
+    model = CanorModel(cfg.replace(identity_conditioning=False)).eval()
+    points = torch.rand(1, cfg.n_points, 3) - 0.5
+    with torch.no_grad():
+        enc = model.encode(points)
+        a = model.decode(enc["blobs"], enc["features"])["tokens"]
+        b = model.decode(enc["blobs"], torch.zeros_like(enc["features"]))["tokens"]
+    assert torch.equal(a, b)  # the point features are not used
+    with_cond = CanorModel(cfg).eval()
+    assert with_cond.num_parameters() > model.num_parameters()
+
+
+def test_per_axis_radii_option(cfg):
+    model = CanorModel(cfg.replace(radius_mode="per_axis")).eval()
+    with torch.no_grad():
+        blobs: Blobs = model.encode(torch.rand(1, cfg.n_points, 3))["blobs"]
+    assert blobs.s.shape == (1, cfg.n_blobs, 3)
+
+
+def test_tiny_model_overfits_one_shape(cfg):
+    torch.manual_seed(0)
+    losses = fit_toy(CanorModel(cfg), steps=300)
+    start = sum(losses[:10]) / 10
+    end = sum(losses[-20:]) / 20
+    assert end < start / 5, (start, end)
+
+
+def test_training_step_is_deterministic(cfg):
+    curves = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        curves.append(fit_toy(CanorModel(cfg), steps=3))
+    assert curves[0] == curves[1]

@@ -1,0 +1,29 @@
+"""The paper's training objective (section 3.4): pure functions of model outputs and targets."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def reconstruction_loss(logits: torch.Tensor, occupancy: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of occupancy logits. Shapes: (B, Q), (B, Q) in [0, 1] -> ()"""
+    return F.binary_cross_entropy_with_logits(logits, occupancy)
+
+
+def voxel_weight_loss(grid_weights: torch.Tensor, grid_occupancy: torch.Tensor) -> torch.Tensor:
+    """L_vox: one minus the cosine similarity between the summed blob weights W_G and the
+    ground-truth occupancy of the grid cells O_G, averaged over the batch.
+
+    It pulls the blobs onto the shape from the first step, before the decoder has learned
+    to use them. Shapes: (B, G), (B, G) -> ()
+    """
+    return (1.0 - F.cosine_similarity(grid_weights, grid_occupancy, dim=-1, eps=1e-8)).mean()
+
+
+def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Tensor,
+               lambda_vox: float) -> dict[str, torch.Tensor]:
+    """L = L_recon + λ_vox · L_vox, with the terms for logging."""
+    recon = reconstruction_loss(outputs["logits"], occupancy)
+    vox = voxel_weight_loss(outputs["grid_weights"], grid_occupancy)
+    return {"loss": recon + lambda_vox * vox, "recon": recon, "vox": vox}
