@@ -98,11 +98,10 @@ def main(argv=None) -> int:
     with torch.no_grad():
         rigger.model.encode(points)  # warm-up
         t_enc, _ = timed(lambda: rigger.model.encode(points), args.repeats)
-        t_dec, tokens = timed(lambda: rigger.decode(rig), args.repeats)
+        t_dec, _ = timed(lambda: rigger.decode(rig), args.repeats)
     print(f"encode {cfg.n_points} points: {t_enc * 1000:.1f} ms")
     print(f"decode blobs -> grid tokens: {t_dec * 1000:.1f} ms  (peak RSS {peak_rss_mb():.0f} MB)\n")
 
-    field = rigger.field(tokens)
     bound = cfg.half_extent
     print("| resolution | method | occupancy queries | decode + mesh (s) | peak RSS (MB) |")
     print("|---|---|---|---|---|")
@@ -126,11 +125,11 @@ def main(argv=None) -> int:
         a, b = lat_c.values > 0, lat_d.values > 0
         iou = (a & b).sum() / max((a | b).sum(), 1)
         same = mesh_c.vertices.shape == mesh_d.vertices.shape and np.array_equal(mesh_c.faces, mesh_d.faces)
-        vdiff = np.abs(mesh_c.vertices - mesh_d.vertices).max() if same and len(mesh_c.vertices) else float("nan")
-        print(f"{res}³: coarse-to-fine makes {lat_d.n_queries / lat_c.n_queries:.1f}x fewer queries, "
-              f"runs {t_d / t_c:.1f}x faster; lattice IoU vs dense {iou:.4f}; "
-              f"same faces: {same}, max vertex difference {vdiff:.1e}; {len(mesh_c.faces):,} faces")
-    del field
+        detail = (f"identical faces, max vertex difference {np.abs(mesh_c.vertices - mesh_d.vertices).max():.1e}"
+                  if same else f"{int((a != b).sum())} of {a.size:,} lattice points on the other side")
+        print(f"{res}³: coarse-to-fine makes {lat_d.n_queries / lat_c.n_queries:.1f}x fewer queries and runs "
+              f"{t_d / t_c:.1f}x faster than dense; inside/outside IoU vs dense {iou:.4f}; {detail}; "
+              f"{len(mesh_c.faces):,} faces")
     return 0
 
 

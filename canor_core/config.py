@@ -20,10 +20,13 @@ class CanorConfig:
     """
 
     n_blobs: int = 16  # n_b, an upper bound on the parts a category needs (paper: 8-24)
-    dim: int = 128  # d, width of point features, blob features and decoder tokens
+    # d, width of point features, blob features and decoder tokens. Occupancy queries cost
+    # about d·512 multiply-adds each (cross-attention to the 8³ grid); 96 keeps a 64³
+    # preview under 0.3 s on 2 CPU cores (benchmarks/inference.py), 128 does not.
+    dim: int = 96
     n_heads: int = 4  # attention heads in every attention block
     n_points: int = 2048  # n_p, surface samples fed to the encoder
-    encoder_blocks: int = 2  # PointTransformer blocks at full resolution (each ~40 ms at N=2048 on 2 CPU cores)
+    encoder_blocks: int = 2  # PointTransformer blocks at full resolution (the encoder's cost)
     knn: int = 16  # k, neighbours of each point in vector attention
     decoder_layers: int = 4  # each layer: self-attention (+ cross-attention to F) + MLP
     grid_res: int = 8  # the blob feature volume is grid_res³ tokens (paper: 8)

@@ -83,7 +83,8 @@ class Decoder(nn.Module):
         if self.cfg.identity_conditioning and features is None:
             raise ValueError("this model is identity-conditioned: pass the source's point features")
         grid_feats, grid_weights = self.voxelize(blobs)  # (B, G, C), (B, G)
-        tokens = self.token_in(self.norm_grid(grid_feats)) + self.grid_pe(positional_encoding(self.grid, self.cfg.pe_freqs))
+        grid_pe = self.grid_pe(positional_encoding(self.grid, self.cfg.pe_freqs))  # (G, C)
+        tokens = self.token_in(self.norm_grid(grid_feats)) + grid_pe  # (B, G, C)
         for layer in self.layers:
             tokens = layer(tokens, features)  # (B, G, C)
         return {"tokens": self.norm_tokens(tokens), "grid_weights": grid_weights}

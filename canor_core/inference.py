@@ -13,7 +13,7 @@ import hashlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Union
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ MAX_INPUT_POINTS = 50_000_000  # vertices or points; more is not a mesh an artis
 MAX_ABS_COORD = 1e8  # beyond this, float32 coordinates have lost the shape's detail
 RIG_FORMAT_VERSION = 1
 
-ShapeInput = Union[trimesh.Trimesh, np.ndarray, tuple]
+ShapeInput = trimesh.Trimesh | np.ndarray | tuple
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,8 @@ def test_marching_cubes_recovers_sphere_radius(method):
 
 
 @pytest.mark.parametrize("field, res, saving", [(sphere_logits(), 64, 3), (sphere_logits(0.2), 128, 5),
-                                                (lambda p: -40.0 * toy_quadruped_sdf(p), 128, 5)])
+                                                (lambda p: -40.0 * toy_quadruped_sdf(p), 64, 5),
+                                                (lambda p: -40.0 * toy_quadruped_sdf(p), 128, 10)])
 def test_coarse_to_fine_equals_dense(field, res, saving):
     coarse = coarse_to_fine_lattice(field, res, 0.75)
     dense = dense_lattice(field, res, 0.75)
