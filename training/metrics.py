@@ -1,0 +1,45 @@
+"""The paper's metrics, exactly as ../shared/DESIGN.md defines them.
+
+* IoU: points uniform in [-1, 1]³ (wider than the decoder's volume, so a shape reaching past
+  it is still judged), inside/outside of prediction against ground truth, |A∩B| / |A∪B|.
+* CD-L1 / CD-L2: points sampled on both surfaces, nearest neighbours in Euclidean distance;
+  the L1 (resp. Euclidean) norm of each nearest-neighbour offset, averaged per direction,
+  then ½·(mean a→b + mean b→a).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+IOU_POINTS = 100_000
+CHAMFER_POINTS = 100_000
+IOU_BOUND = 1.0
+
+Inside = Callable[[np.ndarray], np.ndarray]  # points (Q, 3) -> bool (Q,)
+
+
+def iou_points(n: int = IOU_POINTS, seed: int = 0, bound: float = IOU_BOUND) -> np.ndarray:
+    """The fixed, seeded IoU probe points. Shapes: -> (n, 3)"""
+    return np.random.default_rng(seed).uniform(-bound, bound, (n, 3))
+
+
+def volumetric_iou(pred_inside: np.ndarray, true_inside: np.ndarray) -> float:
+    """|A∩B| / |A∪B| of two boolean occupancy vectors (1.0 when both are empty)."""
+    pred_inside, true_inside = np.asarray(pred_inside, bool), np.asarray(true_inside, bool)
+    union = np.logical_or(pred_inside, true_inside).sum()
+    return 1.0 if union == 0 else float(np.logical_and(pred_inside, true_inside).sum() / union)
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
+    """CD-L1 and CD-L2 between two point sets sampled on surfaces. Shapes: (Na, 3), (Nb, 3)"""
+    if len(a) == 0 or len(b) == 0:
+        return {"cd_l1": float("inf"), "cd_l2": float("inf")}
+    out = {}
+    ab = a - b[cKDTree(b).query(a, workers=-1)[1]]  # (Na, 3) offsets to the nearest b
+    ba = b - a[cKDTree(a).query(b, workers=-1)[1]]  # (Nb, 3)
+    out["cd_l1"] = 0.5 * (np.abs(ab).sum(1).mean() + np.abs(ba).sum(1).mean())
+    out["cd_l2"] = 0.5 * (np.linalg.norm(ab, axis=1).mean() + np.linalg.norm(ba, axis=1).mean())
+    return {k: float(v) for k, v in out.items()}
