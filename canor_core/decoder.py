@@ -89,15 +89,34 @@ class Decoder(nn.Module):
             tokens = layer(tokens, features)  # (B, G, C)
         return {"tokens": self.norm_tokens(tokens), "grid_weights": grid_weights}
 
+    def token_volume(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Grid tokens as a volume for trilinear sampling. Shapes: (B, G, C) -> (B, C, R, R, R)"""
+        B, G, C = tokens.shape
+        R = self.cfg.grid_res
+        return tokens.transpose(1, 2).reshape(B, C, R, R, R)  # 'ij' order: dims are (x, y, z)
+
+    def sample_volume(self, volume: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """Trilinear interpolation of the token volume at points (normalized space).
+
+        Shapes: volume (B, C, R, R, R), points (B, Q, 3) -> (B, Q, C)
+        """
+        B, Q, _ = points.shape
+        # grid_sample wants (x, y, z) = (W, H, D) indices, the reverse of our 'ij' (x, y, z) dims.
+        coords = (points / self.cfg.half_extent).flip(-1).view(B, Q, 1, 1, 3)
+        sampled = F.grid_sample(volume, coords, mode="bilinear", padding_mode="border", align_corners=False)
+        return sampled.view(B, -1, Q).transpose(1, 2)  # (B, Q, C)
+
     def occupancy(self, tokens: torch.Tensor, queries: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
         """Occupancy logits at arbitrary points, in chunks of at most ``chunk`` queries.
 
         Shapes: tokens (B, G, C), queries (B, Q, 3) -> logits (B, Q)
         """
         kv = self.query_attn.context_kv(tokens)  # shared by every chunk
+        volume = self.token_volume(tokens)  # (B, C, R, R, R)
         out = []
         for start in range(0, queries.shape[1], chunk):
-            q = self.query_embed(positional_encoding(queries[:, start:start + chunk], self.cfg.pe_freqs))
+            x = queries[:, start:start + chunk]  # (B, q, 3)
+            q = self.query_embed(positional_encoding(x, self.cfg.pe_freqs)) + self.sample_volume(volume, x)
             h = q + self.query_attn(q, kv=kv)  # (B, q, C)
             out.append(self.occupancy_head(self.norm_query(h)).squeeze(-1))  # (B, q)
         return torch.cat(out, dim=1)

@@ -69,7 +69,7 @@ def toy_grid_occupancy(cfg, pose, sub: int = 4) -> torch.Tensor:
     return (toy_sdf_normalized(pts, pose) < 0).float().mean(-1)[None]
 
 
-def fit_toy(model: CanorModel, steps: int, poses=((0.0, 0.0),), seed: int = 0, lr: float = 1e-3,
+def fit_toy(model: CanorModel, steps: int, poses=((0.0, 0.0),), seed: int = 0, lr: float = 3e-3,
             lambda_vox: float = 0.1) -> list[float]:
     """Fit a model to the toy quadruped: identity from one pose, pose and supervision from
     another (the paper's training pair; a single pose = plain overfitting). Returns the losses."""

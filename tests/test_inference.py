@@ -80,7 +80,7 @@ def test_moving_a_blob_changes_the_shape_near_it(rigger, toy_mesh):
         dist = np.minimum(np.linalg.norm(probe - rest.location[k], axis=1),
                           np.linalg.norm(probe - pose.location[k], axis=1))
         near, far = change[dist < 0.25].mean(), change[dist > 0.5].mean()
-        assert near > 1e-4 and near > 5 * far, (k, near, far)  # local influence
+        assert near > 1e-3 and near > 5 * far, (k, near, far)  # local influence
 
 
 def test_scaling_a_blob_changes_its_radius(rigger, toy_mesh):
@@ -132,3 +132,16 @@ def test_unavailable_device_is_a_clear_error(rigger):
         pytest.skip("a GPU is present")
     with pytest.raises(InputError, match="cuda"):
         Rigger(rigger.model, device="cuda")
+
+
+def test_reposing_with_another_frames_blobs_moves_toward_that_frame(rigger):
+    """The paper's protocol in miniature: rig the rest frame, take the pose blobs of frames
+    with the head lifted, and decode; the result must be closer to those frames than the
+    unchanged rest shape is."""
+    from .conftest import TOY_REST, toy_pose_mesh
+    rig = rigger.rig(TOY_REST)
+    gains = []
+    for target in [(0.0, 0.12), (1.5, 0.12), (3.0, 0.12)]:
+        pose = rigger.pose_of(toy_pose_mesh(target), rig)
+        gains.append(iou_with_toy(rigger, rig, pose, target) - iou_with_toy(rigger, rig, None, target))
+    assert np.mean(gains) > 0.02, gains

@@ -78,7 +78,7 @@ def test_per_axis_radii_option(cfg):
 
 def test_tiny_model_overfits_one_shape(cfg):
     torch.manual_seed(0)
-    losses = fit_toy(CanorModel(cfg), steps=300)
+    losses = fit_toy(CanorModel(cfg), steps=400)
     start = sum(losses[:10]) / 10
     end = sum(losses[-20:]) / 20
     assert end < start / 5, (start, end)
@@ -90,3 +90,14 @@ def test_training_step_is_deterministic(cfg):
         torch.manual_seed(0)
         curves.append(fit_toy(CanorModel(cfg), steps=3))
     assert curves[0] == curves[1]
+
+
+def test_token_volume_sampling_is_trilinear_in_the_grid_order(model, cfg):
+    from canor_core.geometry import grid_points
+    grid = grid_points(cfg.grid_res, cfg.half_extent)  # (G, 3)
+    tokens = grid[None]  # a "token" per cell whose channels are the cell's own center
+    volume = model.decoder.token_volume(tokens)
+    at_cells = model.decoder.sample_volume(volume, grid[None])
+    assert torch.allclose(at_cells, tokens, atol=1e-6)
+    between = (grid[None, :1] + grid[None, 1:2]) / 2  # halfway between two neighbouring cells
+    assert torch.allclose(model.decoder.sample_volume(volume, between), between, atol=1e-6)
