@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+import torch
+
+from training.data import SampleSpec, procedural_sequence, sdf_frame_mesh
+from training.geometry import winding_inside
+from training.procedural import CATEGORIES, split_identities
+
+
+@pytest.mark.parametrize("name", sorted(CATEGORIES))
+def test_marching_cubes_mesh_agrees_with_the_analytic_occupancy(name):
+    cat = CATEGORIES[name]
+    for identity, t in ((0, 0), (3, 5)):
+        sdf = cat.frame_sdf(identity, 1, t)
+        mesh = sdf_frame_mesh(sdf, SampleSpec(mesh_res=96))
+        assert mesh.is_watertight and mesh.volume > 0
+        pts = np.random.default_rng(0).uniform(-0.8, 0.8, (20000, 3))
+        d = sdf(torch.from_numpy(pts)).numpy()
+        away = np.abs(d) > 0.02  # leave out the band where the mesh's facets cut corners
+        assert away.sum() > 10000
+        agree = (winding_inside(mesh, pts[away]) == (d[away] < 0)).mean()
+        assert agree > 0.995, agree
+        assert (d < 0).mean() > 0.002  # the shape is not empty
+
+
+@pytest.mark.parametrize("name", sorted(CATEGORIES))
+def test_identities_and_motions_are_seeded_and_varied(name):
+    cat = CATEGORIES[name]
+    assert cat.identity_params(4) == cat.identity_params(4)
+    assert cat.identity_params(4) != cat.identity_params(5)
+    pts = torch.from_numpy(np.random.default_rng(1).uniform(-0.6, 0.6, (5000, 3)))
+    a = cat.frame_sdf(2, 0, 0)(pts) < 0
+    b = cat.frame_sdf(2, 0, 8)(pts) < 0
+    c = cat.frame_sdf(2, 0, 0)(pts) < 0
+    assert torch.equal(a, c) and not torch.equal(a, b)  # deterministic, and the pose moves
+
+
+def test_laptop_lid_vanishes_when_closed():
+    cat = CATEGORIES["laptop"]
+    ident = cat.identity_params(0)
+    pts = torch.from_numpy(np.random.default_rng(2).uniform(-0.8, 0.8, (40000, 3)))
+    closed = (cat.sdf(pts, ident, {"angle": 0.0}) < 0).double().mean()
+    opened = (cat.sdf(pts, ident, {"angle": 1.6}) < 0).double().mean()
+    base_only = (cat.sdf(pts, ident, {"angle": 0.0}) < 0) & (pts[:, 2] > ident["base_h"] + ident["lid_h"] + 0.01)
+    assert opened > closed and not base_only.any()
+
+
+def test_splits_hold_out_whole_identities():
+    s = split_identities(20)
+    assert set(s["train"]).isdisjoint(s["val"]) and set(s["train"]).isdisjoint(s["test"])
+    assert sorted(s["train"] + s["val"] + s["test"]) == list(range(20))
+    with pytest.raises(ValueError):
+        split_identities(2)
+
+
+def test_preprocessed_sequence_is_normalized_by_its_first_frame():
+    spec = SampleSpec(n_surface=512, n_uniform=512, n_near=512, mesh_res=64)
+    seq = procedural_sequence("quadruped", 1, 0, spec, max_frames=3)
+    assert seq.surface.shape == (3, 512, 3) and seq.grid_occ.shape == (3, 512)
+    verts = (sdf_frame_mesh(CATEGORIES["quadruped"].frame_sdf(1, 0, 0), spec).vertices - seq.center) / seq.extent
+    assert np.isclose((verts.max(0) - verts.min(0)).max(), 1.0)  # longest side 1
+    assert np.allclose((verts.max(0) + verts.min(0)) / 2, 0, atol=1e-6)  # centered
+    assert np.abs(seq.surface[0]).max() <= 0.5 + 1e-5
+    assert 0 < seq.near_occ.mean() < 1 and seq.grid_occ.max() > 0.5

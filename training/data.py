@@ -1,0 +1,245 @@
+"""Training data: animated sequences preprocessed once into sample pools, cached on disk.
+
+A frame becomes, in its sequence's normalized space (frame 0's bounding box: centered, longest
+side 1; DESIGN.md): surface samples, uniform occupancy samples in the decoder's cube,
+near-surface occupancy samples, and the occupancy fraction of each 8³ grid cell (the voxel
+regularizer's target). Training then draws pairs of frames and subsets of the pools, so a
+second epoch costs no preprocessing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from canor_core.geometry import grid_points
+from canor_core.inference import Normalization, surface_samples
+from canor_core.meshing import coarse_to_fine_lattice, lattice_to_mesh
+
+from .procedural import CATEGORIES, split_identities
+
+Inside = Callable[[np.ndarray], np.ndarray]  # object-space points (Q, 3) -> bool (Q,)
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """How many samples of each kind a frame keeps (the pools training draws from)."""
+
+    n_surface: int = 4096
+    n_uniform: int = 8192
+    n_near: int = 8192
+    near_sigmas: tuple[float, ...] = (0.005, 0.02)  # normalized units; half the near samples each
+    half_extent: float = 0.75  # the decoder's cube, as in CanorConfig
+    grid_res: int = 8
+    grid_sub: int = 4  # sub³ points per grid cell for its occupancy fraction
+    mesh_res: int = 128  # marching cubes of analytic fields, to sample their surface
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclass
+class SequenceSamples:
+    """The pools of one sequence, all in its normalized space. T frames.
+
+    Shapes: surface (T, S, 3), uniform (T, U, 3), uniform_occ (T, U), near (T, M, 3),
+    near_occ (T, M), grid_occ (T, G); float32 (occupancies as 0/1 or fractions).
+    """
+
+    name: str
+    surface: np.ndarray
+    uniform: np.ndarray
+    uniform_occ: np.ndarray
+    near: np.ndarray
+    near_occ: np.ndarray
+    grid_occ: np.ndarray
+    center: np.ndarray  # (3,) the normalization, to go back to object space
+    extent: float
+
+    @property
+    def n_frames(self) -> int:
+        return self.surface.shape[0]
+
+    def save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, **{k: v for k, v in self.__dict__.items() if k != "name"}, name=np.array(self.name))
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: Path) -> SequenceSamples:
+        with np.load(path) as data:
+            fields = {k: data[k] for k in data.files}
+        fields["name"] = str(fields["name"])
+        fields["extent"] = float(fields["extent"])
+        return cls(**fields)
+
+
+def preprocess_frame(mesh: trimesh.Trimesh, inside: Inside, norm: Normalization, spec: SampleSpec,
+                     rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Sample pools of one frame. ``mesh`` gives the surface, ``inside`` the ground truth."""
+    surf = norm.to_normalized(surface_samples(mesh, spec.n_surface + spec.n_near, int(rng.integers(2**31))))
+    surface, seeds = surf[:spec.n_surface], surf[spec.n_surface:]
+    sigma = np.repeat(spec.near_sigmas, -(-spec.n_near // len(spec.near_sigmas)))[:spec.n_near, None]
+    near = seeds + rng.normal(size=seeds.shape) * sigma
+    h = spec.half_extent
+    uniform = rng.uniform(-h, h, (spec.n_uniform, 3))
+    cell = 2 * h / spec.grid_res
+    sub = (np.arange(spec.grid_sub) + 0.5) / spec.grid_sub * cell - cell / 2
+    offsets = np.stack(np.meshgrid(sub, sub, sub, indexing="ij"), -1).reshape(-1, 3)
+    grid = grid_points(spec.grid_res, h, dtype=torch.float64).numpy()
+    grid_pts = (grid[:, None, :] + offsets[None]).reshape(-1, 3)  # (G·sub³, 3)
+    queries = np.concatenate([uniform, near, grid_pts])
+    occ = inside(norm.to_object(queries)).astype(np.float32)
+    n_u, n_n = spec.n_uniform, spec.n_near
+    return {"surface": surface, "uniform": uniform, "uniform_occ": occ[:n_u], "near": near,
+            "near_occ": occ[n_u:n_u + n_n], "grid_occ": occ[n_u + n_n:].reshape(len(grid), -1).mean(1)}
+
+
+def stack_frames(name: str, frames: list[dict[str, np.ndarray]], norm: Normalization) -> SequenceSamples:
+    arrays = {k: np.stack([f[k] for f in frames]).astype(np.float32) for k in frames[0]}
+    return SequenceSamples(name=name, center=np.asarray(norm.center), extent=norm.extent, **arrays)
+
+
+def sdf_frame_mesh(sdf, spec: SampleSpec, bound: float = 1.0) -> trimesh.Trimesh:
+    lattice = coarse_to_fine_lattice(lambda q: -sdf(q), spec.mesh_res, bound)
+    return lattice_to_mesh(lattice)
+
+
+def procedural_sequence(category: str, identity: int, sequence: int, spec: SampleSpec,
+                        max_frames: int | None = None) -> SequenceSamples:
+    """Preprocess one procedural sequence (exact occupancy from the analytic SDF)."""
+    cat = CATEGORIES[category]
+    n = cat.sequence_spec(identity, sequence).n_frames
+    n = min(n, max_frames) if max_frames else n
+    rng = np.random.default_rng([identity, sequence, 99])
+    frames, norm = [], None
+    with torch.no_grad():
+        for t in range(n):
+            sdf = cat.frame_sdf(identity, sequence, t)
+            mesh = sdf_frame_mesh(sdf, spec)
+            if norm is None:
+                norm = Normalization.of_points(np.asarray(mesh.vertices))
+            inside = lambda p, sdf=sdf: (sdf(torch.from_numpy(p)) < 0).numpy()  # noqa: E731
+            frames.append(preprocess_frame(mesh, inside, norm, spec, rng))
+    return stack_frames(f"{category}/id{identity:03d}/seq{sequence}", frames, norm)
+
+
+def _cached_procedural(args) -> SequenceSamples:
+    category, identity, sequence, spec, max_frames, cache_dir = args
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"{category}-{spec.key()}-f{max_frames or 0}" / f"id{identity:03d}-seq{sequence}.npz"
+        if path.exists():
+            try:
+                return SequenceSamples.load(path)
+            except (OSError, ValueError, KeyError):
+                path.unlink(missing_ok=True)  # a damaged cache entry is rebuilt, never trusted
+    samples = procedural_sequence(category, identity, sequence, spec, max_frames)
+    if path is not None:
+        samples.save(path)
+    return samples
+
+
+@dataclass
+class CategoryData:
+    """Sequences of one category, split by identity into train / val / test."""
+
+    category: str
+    splits: dict[str, list[SequenceSamples]]
+
+    def summary(self) -> dict:
+        return {split: {"sequences": len(seqs), "frames": int(sum(s.n_frames for s in seqs)),
+                        "names": [s.name for s in seqs]} for split, seqs in self.splits.items()}
+
+
+def load_procedural(category: str, n_identities: int, sequences_per_identity: int | None = None,
+                    max_frames: int | None = None, spec: SampleSpec | None = None,
+                    cache_dir: str | os.PathLike | None = "runs/cache", workers: int = 1,
+                    log: Callable[[str], None] = print) -> CategoryData:
+    """A procedural category, preprocessed (or read from the cache) and split by identity.
+
+    Train and validation identities use all their sequences; test identities only their
+    longest one, as in the paper's protocol.
+    """
+    if category not in CATEGORIES:
+        raise ValueError(f"unknown procedural category {category!r}; choose from {sorted(CATEGORIES)}")
+    spec = spec or SampleSpec()
+    cat = CATEGORIES[category]
+    n_seq = sequences_per_identity or cat.n_sequences
+    ids = split_identities(n_identities)
+    jobs, owners = [], []
+    for split, identities in ids.items():
+        for i in identities:
+            seqs = range(n_seq)
+            if split == "test":
+                seqs = [max(seqs, key=lambda s, i=i: cat.sequence_spec(i, s).n_frames)]
+            for s in seqs:
+                jobs.append((category, i, s, spec, max_frames, cache_dir))
+                owners.append(split)
+    log(f"[data] {category}: {len(jobs)} sequences from {n_identities} identities "
+        f"({', '.join(f'{k} {len(v)}' for k, v in ids.items())}), cache {cache_dir}")
+    results: list[SequenceSamples] = []
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            for k, r in enumerate(pool.map(_cached_procedural, jobs), 1):
+                results.append(r)
+                if k % 10 == 0 or k == len(jobs):
+                    log(f"[data] {k}/{len(jobs)} sequences ready")
+    else:
+        for k, job in enumerate(jobs, 1):
+            results.append(_cached_procedural(job))
+            if k % 10 == 0 or k == len(jobs):
+                log(f"[data] {k}/{len(jobs)} sequences ready")
+    splits: dict[str, list[SequenceSamples]] = {k: [] for k in ids}
+    for owner, r in zip(owners, results, strict=True):
+        splits[owner].append(r)
+    return CategoryData(category, splits)
+
+
+class PairSampler:
+    """Training batches: identity frame M, pose frame M' of one sequence, and queries of M'.
+
+    A fraction α_ns of the queries comes from the near-surface pool, the rest from the
+    uniform pool (the paper's near-surface sampling ratio, scheduled by the trainer).
+    """
+
+    def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0):
+        if not sequences:
+            raise ValueError("no sequences to sample from")
+        self.sequences = list(sequences)
+        self.n_points, self.n_queries = n_points, n_queries
+        weights = np.array([s.n_frames for s in self.sequences], dtype=np.float64)
+        self.weights = weights / weights.sum()
+        self.rng = np.random.default_rng(seed)
+
+    def state(self) -> dict:
+        return self.rng.bit_generator.state
+
+    def set_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
+    def batch(self, batch_size: int, alpha_ns: float) -> dict[str, torch.Tensor]:
+        rng = self.rng
+        out = {k: [] for k in ("source", "target", "queries", "occupancy", "grid_occupancy")}
+        n_near = int(round(alpha_ns * self.n_queries))
+        for _ in range(batch_size):
+            seq = self.sequences[rng.choice(len(self.sequences), p=self.weights)]
+            m, m2 = rng.integers(seq.n_frames, size=2)
+            out["source"].append(seq.surface[m, rng.choice(seq.surface.shape[1], self.n_points, replace=False)])
+            out["target"].append(seq.surface[m2, rng.choice(seq.surface.shape[1], self.n_points, replace=False)])
+            iu = rng.choice(seq.uniform.shape[1], self.n_queries - n_near, replace=False)
+            inn = rng.choice(seq.near.shape[1], n_near, replace=False)
+            out["queries"].append(np.concatenate([seq.uniform[m2, iu], seq.near[m2, inn]]))
+            out["occupancy"].append(np.concatenate([seq.uniform_occ[m2, iu], seq.near_occ[m2, inn]]))
+            out["grid_occupancy"].append(seq.grid_occ[m2])
+        return {k: torch.from_numpy(np.stack(v).astype(np.float32)) for k, v in out.items()}

@@ -1,0 +1,250 @@
+"""Procedural categories: seeded identities and motions with exact occupancy.
+
+Three categories of different character, none needing a download:
+
+* ``quadruped``: body, four two-segment legs, neck, head and tail, smoothly blended so the
+  joints bend like skin; walk, trot and idle motions with head nods and tail wags.
+* ``fish``: a tapered body with a dorsal fin and a tail fin that bends along its whole
+  length with a travelling wave (non-rigid, no joints at all).
+* ``laptop``: a rigid base and a lid on a hinge; the lid opens and closes, and when closed
+  it vanishes into the base from the outside view.
+
+Every shape is a signed distance function in torch (negative inside, object units, Z up),
+so the occupancy of any point is exact. Identities and sequences are drawn from seeded
+generators: the same (category, identity, sequence) indices give the same shapes anywhere.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from canor_core.shapes import capsule_sdf, smooth_union
+
+
+def box_sdf(p: torch.Tensor, half: tuple[float, float, float], radius: float = 0.0) -> torch.Tensor:
+    """Signed distance to an axis-aligned box centered at the origin (rounded by radius)."""
+    q = p.abs() - torch.tensor(half, dtype=p.dtype) + radius
+    return q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0) - radius
+
+
+def _rot_x(a: float) -> torch.Tensor:
+    c, s = math.cos(a), math.sin(a)
+    return torch.tensor([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=torch.float64)
+
+
+def _vec(*v) -> torch.Tensor:
+    return torch.tensor(v, dtype=torch.float64)
+
+
+@dataclass(frozen=True)
+class SequenceSpec:
+    identity: int
+    sequence: int
+    n_frames: int
+
+
+class Category:
+    """A family of shapes: ``identity_params(i)`` (seeded), ``pose_params(identity, seq, t)``,
+    and ``sdf(points, identity, pose)``. Subclasses fill in the three."""
+
+    name = "category"
+    n_sequences = 3  # sequences per identity
+    frame_range = (12, 40)  # frames per sequence are drawn in this range
+
+    def rng(self, *key: int) -> np.random.Generator:
+        # crc32, not hash(): str hashes change between processes.
+        return np.random.default_rng([zlib.crc32(self.name.encode()), *key])
+
+    def identity_params(self, identity: int) -> dict:
+        raise NotImplementedError
+
+    def sequence_params(self, identity: int, sequence: int) -> dict:
+        raise NotImplementedError
+
+    def pose_params(self, seq: dict, t: int) -> dict:
+        raise NotImplementedError
+
+    def sdf(self, p: torch.Tensor, ident: dict, pose: dict) -> torch.Tensor:
+        raise NotImplementedError
+
+    def sequence_spec(self, identity: int, sequence: int) -> SequenceSpec:
+        lo, hi = self.frame_range
+        n = int(self.rng(identity, sequence, 7).integers(lo, hi + 1))
+        return SequenceSpec(identity, sequence, n)
+
+    def frame_sdf(self, identity: int, sequence: int, t: int):
+        """The SDF of one frame as a function of object-space points (..., 3) -> (...)."""
+        ident = self.identity_params(identity)
+        pose = self.pose_params(self.sequence_params(identity, sequence), t)
+
+        def sdf(p: torch.Tensor) -> torch.Tensor:
+            return self.sdf(p.to(torch.float64), ident, pose).to(p.dtype)
+        return sdf
+
+
+class Quadruped(Category):
+    name = "quadruped"
+
+    def identity_params(self, identity: int) -> dict:
+        r = self.rng(identity)
+        u = lambda lo, hi: float(r.uniform(lo, hi))  # noqa: E731
+        return {"body_len": u(0.34, 0.52), "body_r": u(0.08, 0.13), "leg_len": u(0.2, 0.34),
+                "knee": u(0.4, 0.6), "leg_r": u(0.028, 0.045), "neck_len": u(0.12, 0.22),
+                "neck_r": u(0.035, 0.06), "head_len": u(0.08, 0.16), "head_r": u(0.045, 0.075),
+                "tail_len": u(0.08, 0.22), "tail_r": u(0.012, 0.025), "width": u(0.06, 0.1),
+                "neck_angle": u(0.6, 1.1)}
+
+    def sequence_params(self, identity: int, sequence: int) -> dict:
+        r = self.rng(identity, sequence)
+        gait = ("walk", "trot", "idle")[sequence % 3]
+        return {"gait": gait, "phase0": float(r.uniform(0, 2 * math.pi)),
+                "speed": float(r.uniform(0.25, 0.45)), "swing": float(r.uniform(0.25, 0.55)),
+                "nod": float(r.uniform(0.1, 0.45)), "wag": float(r.uniform(0.2, 0.8)),
+                "nod_speed": float(r.uniform(0.15, 0.35))}
+
+    def pose_params(self, seq: dict, t: int) -> dict:
+        phase = seq["phase0"] + seq["speed"] * t
+        # Leg phase offsets: walk is a four-beat gait, trot moves diagonal pairs together.
+        offsets = {"walk": (0.0, math.pi, 0.5 * math.pi, 1.5 * math.pi),
+                   "trot": (0.0, math.pi, math.pi, 0.0), "idle": (0.0, 0.0, 0.0, 0.0)}[seq["gait"]]
+        swing = 0.0 if seq["gait"] == "idle" else seq["swing"]
+        hips = [swing * math.sin(phase + o) for o in offsets]
+        knees = [swing * 1.2 * max(0.0, math.sin(phase + o + 0.5 * math.pi)) for o in offsets]
+        slow = seq["phase0"] + seq["nod_speed"] * t
+        return {"hips": hips, "knees": knees, "nod": seq["nod"] * math.sin(slow),
+                "wag": seq["wag"] * math.sin(2.3 * slow), "bob": 0.01 * math.sin(2 * phase)}
+
+    def sdf(self, p: torch.Tensor, ident: dict, pose: dict) -> torch.Tensor:
+        L, R = ident["body_len"], ident["body_r"]
+        z0 = ident["leg_len"] + pose["bob"]  # body height: feet near z = 0 at rest
+        front, back = _vec(L / 2, 0, z0), _vec(-L / 2, 0, z0)
+        parts = [capsule_sdf(p, back, front, R)]
+        w, thigh = ident["width"], ident["leg_len"] * ident["knee"]
+        shin = ident["leg_len"] - thigh
+        for i, (x, y) in enumerate([(L / 2, w), (L / 2, -w), (-L / 2, w), (-L / 2, -w)]):
+            hip = _vec(x * 0.85, y, z0 - 0.3 * R)
+            a = pose["hips"][i]
+            knee = hip + thigh * _vec(math.sin(a), 0, -math.cos(a))
+            b = a - pose["knees"][i] * (1 if i < 2 else -1)  # front knees bend back, hind forward
+            foot = knee + shin * _vec(math.sin(b), 0, -math.cos(b))
+            parts += [capsule_sdf(p, hip, knee, ident["leg_r"] * 1.15), capsule_sdf(p, knee, foot, ident["leg_r"])]
+        na = ident["neck_angle"] + pose["nod"] * 0.5
+        neck_base = front + _vec(0.3 * R, 0, 0.2 * R)
+        neck_top = neck_base + ident["neck_len"] * _vec(math.cos(na), 0, math.sin(na))
+        ha = pose["nod"] - 0.2
+        head_tip = neck_top + ident["head_len"] * _vec(math.cos(ha), 0, math.sin(ha))
+        parts += [capsule_sdf(p, neck_base, neck_top, ident["neck_r"]),
+                  capsule_sdf(p, neck_top, head_tip, ident["head_r"])]
+        tail_base = back - _vec(0.6 * R, 0, -0.3 * R)
+        wag = pose["wag"]
+        tail_tip = tail_base + ident["tail_len"] * _vec(-math.cos(wag) * 0.8, math.sin(wag) * 0.8, 0.6)
+        parts.append(capsule_sdf(p, tail_base, tail_tip, ident["tail_r"]))
+        return smooth_union(torch.stack(parts, dim=-1), 0.025)
+
+
+class Fish(Category):
+    name = "fish"
+    n_spine = 20  # spheres along the spine, blended into one smooth body
+
+    def identity_params(self, identity: int) -> dict:
+        r = self.rng(identity)
+        u = lambda lo, hi: float(r.uniform(lo, hi))  # noqa: E731
+        return {"length": u(0.7, 1.0), "girth": u(0.08, 0.14), "flat": u(0.55, 0.85),
+                "head_pos": u(0.2, 0.35), "fin_h": u(0.05, 0.12), "tail_h": u(0.1, 0.2)}
+
+    def sequence_params(self, identity: int, sequence: int) -> dict:
+        r = self.rng(identity, sequence)
+        return {"phase0": float(r.uniform(0, 2 * math.pi)), "speed": float(r.uniform(0.3, 0.6)),
+                "amp": float(r.uniform(0.05, 0.14)), "wavelength": float(r.uniform(0.7, 1.4)),
+                "turn": float(r.uniform(-0.25, 0.25)) if sequence % 3 == 2 else 0.0}
+
+    def pose_params(self, seq: dict, t: int) -> dict:
+        return {"phase": seq["phase0"] + seq["speed"] * t, "amp": seq["amp"],
+                "wavelength": seq["wavelength"], "turn": seq["turn"] * math.sin(0.1 * t)}
+
+    def spine(self, ident: dict, pose: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Spine points (n, 3) from head (s = 0) to tail (s = 1), and body radii (n,)."""
+        s = torch.linspace(0, 1, self.n_spine, dtype=torch.float64)
+        L = ident["length"]
+        amp = pose["amp"] * (0.2 + 0.8 * s ** 2)  # the tail swings more than the head
+        lateral = amp * torch.sin(2 * math.pi * s * L / pose["wavelength"] - pose["phase"])
+        lateral = lateral + pose["turn"] * s ** 2
+        x = L * (0.5 - s)
+        spine = torch.stack([x, lateral, torch.zeros_like(s)], dim=-1)
+        h = ident["head_pos"]
+        profile = torch.where(s < h, torch.sqrt((s / h).clamp(0.05, 1.0)), 1 - 0.85 * ((s - h) / (1 - h)) ** 1.2)
+        return spine, ident["girth"] * profile
+
+    def sdf(self, p: torch.Tensor, ident: dict, pose: dict) -> torch.Tensor:
+        spine, radii = self.spine(ident, pose)
+        parts = []
+        for i in range(self.n_spine - 1):
+            a, b = spine[i], spine[i + 1]
+            ra = float((radii[i] + radii[i + 1]) / 2)
+            # Stretch space sideways about the segment: an elliptic, laterally flat cross-section.
+            d = p - (a + b) / 2
+            d = torch.stack([d[..., 0], d[..., 1] / ident["flat"], d[..., 2]], dim=-1) + (a + b) / 2
+            parts.append(capsule_sdf(d, a, b, ra))
+        mid = spine[self.n_spine // 3]
+        fin_top = mid + _vec(-0.08, 0, ident["girth"] + ident["fin_h"])
+        parts.append(capsule_sdf(p, mid + _vec(0.05, 0, 0.5 * ident["girth"]), fin_top, 0.012))
+        tail = spine[-1]
+        for dz in (1.0, -1.0):
+            tip = tail + _vec(-0.06, 0, dz * ident["tail_h"])
+            parts.append(capsule_sdf(p, tail, tip, 0.015))
+        return smooth_union(torch.stack(parts, dim=-1), 0.02)
+
+
+class Laptop(Category):
+    name = "laptop"
+    frame_range = (12, 36)
+
+    def identity_params(self, identity: int) -> dict:
+        r = self.rng(identity)
+        u = lambda lo, hi: float(r.uniform(lo, hi))  # noqa: E731
+        return {"width": u(0.7, 1.0), "depth": u(0.45, 0.65), "base_h": u(0.03, 0.06),
+                "lid_h": u(0.015, 0.03), "lid_depth": u(0.85, 1.0), "round": u(0.003, 0.012)}
+
+    def sequence_params(self, identity: int, sequence: int) -> dict:
+        r = self.rng(identity, sequence)
+        start = float(r.uniform(0.0, 0.6))
+        end = float(r.uniform(1.4, 2.0))
+        if sequence % 2:
+            start, end = end, start  # closing instead of opening
+        return {"start": start, "end": end}
+
+    def pose_params(self, seq: dict, t: int) -> dict:
+        spec_t = min(1.0, t / 20.0)
+        ease = 0.5 - 0.5 * math.cos(math.pi * spec_t)
+        return {"angle": seq["start"] + (seq["end"] - seq["start"]) * ease}
+
+    def sdf(self, p: torch.Tensor, ident: dict, pose: dict) -> torch.Tensor:
+        W, D, hb, hl = ident["width"], ident["depth"], ident["base_h"], ident["lid_h"]
+        base = box_sdf(p - _vec(0, 0, hb / 2), (W / 2, D / 2, hb / 2), ident["round"])
+        # The hinge runs along x at the back top edge of the base; angle 0 = closed (lid on base).
+        hinge = _vec(0, -D / 2, hb)
+        local = (p - hinge) @ _rot_x(pose["angle"]).to(p.dtype)  # rotate points into the lid frame
+        lid_d = D * ident["lid_depth"]
+        lid = box_sdf(local - _vec(0, lid_d / 2, hl / 2), (W / 2, lid_d / 2, hl / 2), ident["round"])
+        # A hinge barrel joins lid and base at every angle, as on a real laptop.
+        barrel = capsule_sdf(p, hinge + _vec(-0.4 * W, 0, 0), hinge + _vec(0.4 * W, 0, 0), 0.6 * hl + 0.004)
+        return torch.minimum(torch.minimum(base, lid), barrel)
+
+
+CATEGORIES: dict[str, Category] = {c.name: c for c in (Quadruped(), Fish(), Laptop())}
+
+
+def split_identities(n_identities: int, val_fraction: float = 0.1, test_fraction: float = 0.1
+                     ) -> dict[str, list[int]]:
+    """Whole identities per split: the last ones are test, those before them validation."""
+    n_test = max(1, round(n_identities * test_fraction))
+    n_val = max(1, round(n_identities * val_fraction))
+    if n_identities < n_test + n_val + 1:
+        raise ValueError(f"{n_identities} identities cannot make train, validation and test splits")
+    ids = list(range(n_identities))
+    return {"train": ids[:-(n_val + n_test)], "val": ids[-(n_val + n_test):-n_test], "test": ids[-n_test:]}
