@@ -1,0 +1,344 @@
+"""Train a CANOR category model (paper section 3.4 / 4.1).
+
+    python -m training.train --preset tiny out_dir=runs/quadruped-tiny
+    python -m training.train --config my.toml steps=20000 model.dim=128
+    torchrun --nproc_per_node 2 -m training.train --preset tiny   # data-parallel (gloo / NCCL)
+
+Pairs of frames of one sequence: identity (s, o, f) and point features from frame M, pose
+(x, r) from frame M', supervised with M' occupancy. Loss: BCE + λ_vox · L_vox. Near-surface
+ratio α_ns on the paper's schedule, scaled to the run's length. AdamW + one-cycle (linear).
+The run checkpoints to ``out_dir`` and resumes from it exactly when started again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from canor_core import PRESETS, CanorConfig, CanorModel, load_checkpoint, save_checkpoint
+
+from .data import CategoryData, PairSampler, load_procedural
+from .losses import canor_loss
+from .state import load_train_state, save_train_state
+
+
+@dataclass
+class TrainConfig:
+    """One training run. Every field can be set from a TOML file or a key=value override."""
+
+    preset: str = "tiny"  # model preset (canor_core.PRESETS), refined by `model`
+    model: dict = field(default_factory=dict)  # CanorConfig field overrides, e.g. {"dim": 128}
+    category: str = "quadruped"  # a procedural category (training.procedural.CATEGORIES)
+    n_identities: int = 20  # identities generated; split 80/10/10 by identity
+    sequences_per_identity: int | None = None  # default: the category's own count
+    max_frames: int | None = 24  # frames kept per sequence (None: all)
+    cache_dir: str = "runs/cache"  # preprocessed sample pools; a second run costs no preprocessing
+    data_workers: int = 2  # processes preprocessing sequences
+    steps: int = 2000  # optimizer steps; every schedule is scaled to this
+    batch_size: int = 8  # pairs per step (per process under torchrun)
+    n_queries: int = 1024  # occupancy queries per pair
+    lr: float = 5e-4  # peak learning rate of the one-cycle schedule (paper: 5e-4)
+    weight_decay: float = 0.01
+    pct_start: float = 0.05  # fraction of the run spent warming up to the peak rate
+    grad_clip: float = 1.0  # max gradient norm
+    lambda_vox: float = 0.1  # λ_vox of the voxel-weight regularizer
+    # α_ns schedule: ns_values[0] until ns_breaks[0]·steps, linear to ns_values[1] at
+    # ns_breaks[1]·steps, then ns_values[2] (paper: 0 until 200k, 0.5 at 250k, 0.8, of 300k).
+    ns_breaks: tuple[float, float] = (0.667, 0.833)
+    ns_values: tuple[float, float, float] = (0.0, 0.5, 0.8)
+    eval_every: int = 250  # validation every N steps (and at the end)
+    ckpt_every: int = 250  # checkpoint every N steps (and at the end)
+    log_every: int = 25
+    val_frames: int = 6  # target frames per validation sequence
+    seed: int = 0
+    out_dir: str = "runs/tiny"
+    device: str = "cpu"  # "cuda" under torchrun uses cuda:LOCAL_RANK
+    bf16: bool = False  # bf16 autocast (GPU)
+    threads: int | None = None  # torch CPU threads (default: torch's choice)
+
+    def model_config(self) -> CanorConfig:
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown model preset {self.preset!r}; choose from {sorted(PRESETS)}")
+        return PRESETS[self.preset].replace(**self.model)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown training config keys {unknown}")
+        data = dict(data)
+        for key in ("ns_breaks", "ns_values"):
+            if key in data:
+                data[key] = tuple(data[key])
+        return cls(**data)
+
+
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    # Tests: seconds on one core.
+    "test": {"preset": "test", "n_identities": 5, "sequences_per_identity": 1, "max_frames": 4,
+             "steps": 40, "batch_size": 2, "n_queries": 256, "eval_every": 20, "ckpt_every": 20,
+             "log_every": 10, "val_frames": 2, "lr": 3e-3, "ns_breaks": (0.3, 0.6)},
+    # CPU: minutes to an hour on 2 cores.
+    "tiny": {"preset": "tiny", "n_identities": 20, "max_frames": 24, "steps": 3000, "batch_size": 8,
+             "n_queries": 1024, "lr": 1e-3, "ns_breaks": (0.3, 0.5)},
+    # GPU: the standard model.
+    "base": {"preset": "base", "n_identities": 60, "max_frames": None, "steps": 60000, "batch_size": 32,
+             "n_queries": 2048, "eval_every": 2000, "ckpt_every": 2000, "log_every": 100},
+}
+
+
+def alpha_ns(step: int, cfg: TrainConfig) -> float:
+    """The near-surface sampling ratio at a step (piecewise linear in the run's fraction)."""
+    f = step / max(cfg.steps, 1)
+    (b0, b1), (v0, v1, v2) = cfg.ns_breaks, cfg.ns_values
+    if f < b0:
+        return v0
+    if f < b1:
+        return v0 + (v1 - v0) * (f - b0) / (b1 - b0)
+    return v2
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """key=value pairs (values parsed as JSON when they can be); 'model.dim=128' nests."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not key=value")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        target = out
+        *parents, last = key.split(".")
+        for p in parents:
+            target = target.setdefault(p, {})
+        target[last] = value
+    return out
+
+
+def build_config(preset: str | None = None, config_file: str | None = None,
+                 overrides: dict[str, Any] | None = None) -> TrainConfig:
+    data: dict[str, Any] = {}
+    for layer in (TRAIN_PRESETS[preset] if preset else {},
+                  tomllib.loads(Path(config_file).read_text()) if config_file else {},
+                  overrides or {}):
+        for key, value in layer.items():
+            if key == "model":
+                data["model"] = {**data.get("model", {}), **value}
+            else:
+                data[key] = value
+    return TrainConfig.from_dict(data)
+
+
+class Distributed:
+    """torchrun's environment, or a single process."""
+
+    def __init__(self, device: str):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.enabled = self.world > 1
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        self.device = torch.device(f"cuda:{local}" if device == "cuda" and self.enabled else device)
+        if self.enabled and not dist.is_initialized():
+            dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.enabled:
+            dist.barrier()
+
+    def close(self) -> None:
+        if self.enabled and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+@torch.no_grad()
+def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) -> dict[str, float]:
+    """The evaluation protocol on the validation sequences' sample pools: frame 0 is the
+    source, later frames the targets. IoU over the target's uniform and near-surface pools
+    (a training-time gauge; ``training.evaluate`` computes the paper's metrics on meshes),
+    next to the same model decoding the source in its own pose ("unchanged")."""
+    model.eval()
+    n_p = model.cfg.n_points
+    rng = np.random.default_rng(0)
+    ious, unchanged = [], []
+    for seq in data.splits["val"]:
+        src = torch.from_numpy(seq.surface[0, rng.choice(seq.surface.shape[1], n_p, replace=False)])[None].to(device)
+        enc = model.encode(src)
+        targets = np.linspace(1, seq.n_frames - 1, min(cfg.val_frames, seq.n_frames - 1)).round().astype(int)
+        decoded_src = model.decode(enc["blobs"], enc["features"])["tokens"]
+        for t in targets:
+            tgt = torch.from_numpy(seq.surface[t, rng.choice(seq.surface.shape[1], n_p, replace=False)])[None]
+            blobs = enc["blobs"].with_pose(**model.encode(tgt.to(device))["blobs"].pose())
+            q = torch.from_numpy(np.concatenate([seq.uniform[t], seq.near[t]]))[None].to(device)
+            truth = np.concatenate([seq.uniform_occ[t], seq.near_occ[t]]) > 0.5
+            for tokens, out in ((model.decode(blobs, enc["features"])["tokens"], ious), (decoded_src, unchanged)):
+                pred = (model.occupancy(tokens, q)[0] > 0).cpu().numpy()
+                out.append((pred & truth).sum() / max((pred | truth).sum(), 1))
+    model.train()
+    return {"val_iou": float(np.mean(ious)), "val_iou_unchanged": float(np.mean(unchanged))}
+
+
+def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[str, Any]:
+    """Run (or resume) training; returns a summary. ``stop_after`` ends the process early
+    after that many steps, as an interruption would (for tests of resuming)."""
+    env = Distributed(cfg.device)
+    say = log if env.main else (lambda *a, **k: None)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path, state_path = out / "checkpoint.safetensors", out / "train_state.safetensors"
+    model_cfg = cfg.model_config()
+    torch.manual_seed(cfg.seed)
+
+    data = None
+    for turn in ((0,), tuple(range(1, env.world))):  # rank 0 fills the cache, then the others read it
+        if env.rank in turn:
+            data = load_procedural(cfg.category, cfg.n_identities, cfg.sequences_per_identity, cfg.max_frames,
+                                   cache_dir=cfg.cache_dir, workers=cfg.data_workers, log=say)
+        env.barrier()
+
+    model = CanorModel(model_cfg).to(env.device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    # At least two warm-up steps: OneCycleLR divides by the warm-up length.
+    pct_start = min(0.5, max(cfg.pct_start, 2.0 / cfg.steps))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=pct_start,
+                                                anneal_strategy="linear")
+    sampler = PairSampler(data.splits["train"], model_cfg.n_points, cfg.n_queries, seed=cfg.seed + 1000 * env.rank)
+    history: list[dict] = []
+    step = 0
+    if ckpt_path.exists() and state_path.exists():
+        saved, meta = load_checkpoint(ckpt_path, env.device)
+        if meta.get("train_config", {}).get("steps") != cfg.steps or saved.cfg != model_cfg:
+            raise ValueError(f"{out} holds a run with another config; use a new out_dir to start afresh")
+        model.load_state_dict(saved.state_dict())
+        extra = load_train_state(state_path, opt)
+        sched.load_state_dict(extra["scheduler"])
+        samplers = extra["samplers"]
+        sampler.set_state(samplers[env.rank] if env.rank < len(samplers) else samplers[0])
+        step, history = extra["step"], extra["history"]
+        say(f"[train] resumed from {ckpt_path} at step {step}")
+    net = torch.nn.parallel.DistributedDataParallel(model) if env.enabled else model
+    say(f"[train] {cfg.category}: {model.num_parameters():,} parameters, {cfg.steps} steps, batch {cfg.batch_size}"
+        f" x {env.world} process(es), device {env.device}")
+
+    def save(step_done: int) -> None:
+        states = [sampler.state()]
+        if env.enabled:
+            gathered = [None] * env.world
+            dist.all_gather_object(gathered, sampler.state())
+            states = gathered
+        if not env.main:
+            return
+        meta = {"category": cfg.category, "train_config": cfg.to_dict(), "step": step_done,
+                "data": data.summary(), "history": history[-1:] if history else []}
+        save_checkpoint(ckpt_path, model, meta)
+        save_train_state(state_path, opt, {"step": step_done, "scheduler": sched.state_dict(),
+                                           "samplers": states, "history": history})
+
+    t0, last_log, losses, step_losses = time.perf_counter(), step, [], []
+    net.train()
+    while step < cfg.steps:
+        batch = {k: v.to(env.device) for k, v in sampler.batch(cfg.batch_size, alpha_ns(step, cfg)).items()}
+        with torch.autocast(env.device.type, dtype=torch.bfloat16, enabled=cfg.bf16):
+            outputs = net(batch["source"], batch["target"], batch["queries"])
+        outputs = {k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in outputs.items()}
+        terms = canor_loss(outputs, batch["occupancy"], batch["grid_occupancy"], cfg.lambda_vox)
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        lr = sched.get_last_lr()[0]  # the rate this step used
+        opt.step()
+        step += 1
+        if step < cfg.steps:  # one-cycle is defined for total_steps updates, not one more
+            sched.step()
+        losses.append({k: v.item() for k, v in terms.items()} | {"grad_norm": float(grad_norm)})
+        step_losses.append(losses[-1]["loss"])
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            dt = time.perf_counter() - t0
+            rate = (step - last_log) / max(dt, 1e-9)
+            mean = {k: float(np.mean([x[k] for x in losses])) for k in losses[0]}
+            eta = (cfg.steps - step) / max(rate, 1e-9)
+            say(f"[train] step {step}/{cfg.steps} loss {mean['loss']:.4f} (recon {mean['recon']:.4f}, "
+                f"vox {mean['vox']:.4f}) α_ns {alpha_ns(step - 1, cfg):.2f} lr {lr:.2e} "
+                f"{rate:.2f} it/s ETA {eta / 60:.1f} min")
+            history.append({"step": step, "wall_s": round(dt, 3), **{k: round(v, 6) for k, v in mean.items()}})
+            t0, last_log, losses, step_losses = time.perf_counter(), step, [], []
+        if env.main and (step % cfg.eval_every == 0 or step == cfg.steps):
+            metrics = validate(model, data, cfg, env.device)
+            say(f"[val] step {step} IoU {metrics['val_iou']:.4f} (source decoded unchanged "
+                f"{metrics['val_iou_unchanged']:.4f})")
+            if history:
+                history[-1].update(metrics)
+            else:
+                history.append({"step": step, **metrics})
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            save(step)
+        if stop_after is not None and step >= stop_after:
+            break
+
+    digest = weights_digest(model)
+    if env.enabled:
+        (out / f"weights-rank{env.rank}.sha256").write_text(digest)
+    env.barrier()
+    env.close()
+    summary = {"step": step, "checkpoint": str(ckpt_path), "history": history, "weights_sha256": digest,
+               "step_losses": step_losses}
+    if env.main and step == cfg.steps:
+        (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "step_losses"},
+                                                     indent=1))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", choices=sorted(TRAIN_PRESETS), help="a training preset")
+    parser.add_argument("--config", help="a TOML file of TrainConfig fields")
+    parser.add_argument("overrides", nargs="*", help="key=value, e.g. steps=500 model.dim=64")
+    args = parser.parse_args(argv)
+    try:
+        cfg = build_config(args.preset or ("tiny" if not args.config else None), args.config,
+                           parse_overrides(args.overrides))
+        cfg.model_config()
+    except (ValueError, TypeError, OSError, tomllib.TOMLDecodeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    train(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
