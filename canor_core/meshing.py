@@ -9,6 +9,7 @@ same mesh as a dense evaluation, for a fraction of the queries.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -64,10 +65,14 @@ def dense_lattice(field: Field, res: int, bound: float, chunk: int = 65536) -> L
 
 
 def coarse_to_fine_lattice(field: Field, res: int, bound: float, coarse_res: int | None = None,
-                           chunk: int = 65536) -> LatticeResult:
+                           chunk: int = 65536, lipschitz: float | None = None) -> LatticeResult:
     """The same lattice as ``dense_lattice``, refining only cells near the surface.
 
     ``coarse_res`` (default res / 4, at least 8) must divide ``res`` by a power of two.
+    ``lipschitz``: a bound on the field's slope (1 for a signed distance). When given, a cell
+    is also refined when a corner is closer to the level than the slope allows the surface to
+    be, so no thin part is missed between coarse samples; without it (a network's logits),
+    only cells whose corners disagree are refined.
     """
     _check_resolution(res)
     r = coarse_res or max(8, res // 4)
@@ -81,7 +86,11 @@ def coarse_to_fine_lattice(field: Field, res: int, bound: float, coarse_res: int
         inside = (values > LEVEL).float()[None, None]  # (1, 1, r+1, r+1, r+1)
         any_in = F.max_pool3d(inside, 2, stride=1)  # (1, 1, r, r, r) per cell
         all_in = -F.max_pool3d(-inside, 2, stride=1)
-        crossing = (any_in != all_in).float()  # cells the surface passes through
+        crossing = any_in != all_in  # cells the surface passes through
+        if lipschitz is not None:  # cells the surface may pass through between their corners
+            closest = -F.max_pool3d(-(values - LEVEL).abs()[None, None], 2, stride=1)
+            crossing |= closest < lipschitz * math.sqrt(3) * (2.0 * bound / r)
+        crossing = crossing.float()
         marked = F.max_pool3d(crossing, 3, stride=1, padding=1)  # dilate by one cell
         # Fine points covered by a marked cell (cell i covers fine points 2i .. 2i+2).
         marked_up = F.interpolate(marked, scale_factor=2, mode="nearest")  # (1, 1, 2r, 2r, 2r)

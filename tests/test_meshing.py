@@ -64,3 +64,15 @@ def test_empty_field_gives_an_empty_mesh_and_bad_resolution_is_rejected():
         coarse_to_fine_lattice(sphere_logits(), 96, 1.0, coarse_res=40)
     with pytest.raises(InputError, match="method"):
         extract_mesh(sphere_logits(), res=16, method="fast")
+
+
+def test_lipschitz_bound_finds_parts_thinner_than_a_coarse_cell():
+    def slab(p):  # a 0.05-thick plate: between the samples of the 16³ coarse lattice (step 0.125)
+        return -(p[:, 2] - 0.06).abs() + 0.025
+
+    plain = coarse_to_fine_lattice(slab, 64, 1.0)
+    bounded = coarse_to_fine_lattice(slab, 64, 1.0, lipschitz=1.0)
+    dense = dense_lattice(slab, 64, 1.0)
+    assert (dense.values > 0).any() and not (plain.values > 0).any()  # sign-only refinement misses it
+    assert np.array_equal(bounded.values > 0, dense.values > 0)
+    assert bounded.n_queries < dense.n_queries

@@ -27,6 +27,7 @@ from canor_core.meshing import coarse_to_fine_lattice, lattice_to_mesh
 
 from .procedural import CATEGORIES, split_identities
 
+PREPROCESS_VERSION = 2  # bump when preprocessing changes, so old caches are not reused
 Inside = Callable[[np.ndarray], np.ndarray]  # object-space points (Q, 3) -> bool (Q,)
 
 
@@ -44,7 +45,9 @@ class SampleSpec:
     mesh_res: int = 128  # marching cubes of analytic fields, to sample their surface
 
     def key(self) -> str:
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+        """Names the cache: changes with any field, and with PREPROCESS_VERSION."""
+        doc = {**asdict(self), "version": PREPROCESS_VERSION}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
 
 
 @dataclass
@@ -111,7 +114,10 @@ def stack_frames(name: str, frames: list[dict[str, np.ndarray]], norm: Normaliza
 
 
 def sdf_frame_mesh(sdf, spec: SampleSpec, bound: float = 1.0) -> trimesh.Trimesh:
-    lattice = coarse_to_fine_lattice(lambda q: -sdf(q), spec.mesh_res, bound)
+    """Marching cubes of an analytic shape. Its SDFs change by at most about 2 per unit of
+    distance (the fish's flattened body stretches space by up to 1.8), which lets
+    coarse-to-fine find parts thinner than a coarse cell (a closed laptop's base)."""
+    lattice = coarse_to_fine_lattice(lambda q: -sdf(q), spec.mesh_res, bound, lipschitz=2.0)
     return lattice_to_mesh(lattice)
 
 
@@ -190,7 +196,7 @@ def load_procedural(category: str, n_identities: int, sequences_per_identity: in
         f"({', '.join(f'{k} {len(v)}' for k, v in ids.items())}), cache {cache_dir}")
     results: list[SequenceSamples] = []
     if workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
+        with ProcessPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
             for k, r in enumerate(pool.map(_cached_procedural, jobs), 1):
                 results.append(r)
                 if k % 10 == 0 or k == len(jobs):

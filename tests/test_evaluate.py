@@ -1,0 +1,44 @@
+import json
+
+import numpy as np
+import torch
+
+from canor_core import Blobs, Rigger
+from training.evaluate import evaluate, markdown_table, procedural_test_sequences
+from training.geometry import blob_skinning
+
+
+def blobs(x, r=None):
+    K = len(x)
+    return Blobs(x=torch.tensor([x], dtype=torch.float32),
+                 r=torch.tensor([r or [[1.0, 0, 0, 0]] * K], dtype=torch.float32),
+                 s=torch.full((1, K, 1), 0.2), o=torch.ones(1, K), f=torch.zeros(1, K, 2))
+
+
+def test_blob_skinning_follows_rigid_blob_motions():
+    verts = np.random.default_rng(0).uniform(-0.5, 0.5, (200, 3))
+    rest = blobs([[-0.3, 0, 0], [0.3, 0, 0]])
+    assert np.allclose(blob_skinning(verts, rest, rest), verts, atol=1e-6)
+    moved = blobs([[-0.2, 0, 0], [0.4, 0, 0]])  # both blobs shift by +0.1 x
+    assert np.allclose(blob_skinning(verts, rest, moved), verts + [0.1, 0, 0], atol=1e-6)
+    # Rotating both blobs 90° about z about their own centers moves a point at a center nowhere.
+    q = [0.7071068, 0, 0, 0.7071068]
+    turned = blobs([[-0.3, 0, 0], [0.3, 0, 0]], [q, q])
+    out = blob_skinning(np.array([[-0.3, 0.0, 0.0], [-0.3, 0.1, 0.0]]), rest, turned)
+    assert np.allclose(out[0], [-0.3, 0, 0], atol=1e-3)
+    assert np.allclose(out[1], [-0.4, 0, 0], atol=2e-2)  # dominated by the left blob: turned about it
+
+
+def test_evaluation_protocol_runs_and_reports_every_method(model):
+    sequences = procedural_test_sequences("laptop", 5, sequences_per_identity=1, max_frames=3, mesh_res=64)
+    assert len(sequences) == 1 and len(sequences[0].frames) == 3
+    result = evaluate(Rigger(model), sequences, max_targets=2, resolution=32, log=lambda *a: None)
+    row = result["sequences"][sequences[0].name]
+    for method in ("canor", "source_unchanged", "blob_skinning"):
+        assert row[method]["targets"] == 2
+        assert 0 <= row[method]["iou"] <= 1 and row[method]["cd_l1"] >= row[method]["cd_l2"] >= 0
+    # The laptop's lid moves: the unchanged source is a real but imperfect guess.
+    assert 0.2 < row["source_unchanged"]["iou"] < 0.999
+    table = markdown_table(result)
+    assert table.count("\n") == 4 and "**mean**" in table and "blob skinning IoU" in table
+    json.dumps(result)

@@ -1,0 +1,164 @@
+"""Evaluate a checkpoint with the paper's protocol (section 4.2) and DESIGN.md's metrics.
+
+    python -m training.evaluate runs/quadruped-tiny/checkpoint.safetensors --out runs/quadruped-tiny/eval
+
+Per test sequence, frame 0 is the source and every later frame a target; the source is
+re-posed with the pose blobs regressed from the target (identity from the source). Shapes
+are compared in the sequence's normalized space. Next to CANOR, on the same frames:
+
+* **source unchanged**: the source shape itself (how much motion there is to recover);
+* **blob skinning**: the source mesh's vertices moved by the blobs' rigid motions blended
+  with their normalized kernel weights (no decoder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from canor_core import Rigger
+from canor_core.inference import Normalization, surface_samples
+
+from .data import SampleSpec, sdf_frame_mesh
+from .geometry import blob_skinning, winding_inside
+from .metrics import CHAMFER_POINTS, IOU_POINTS, chamfer, iou_points, volumetric_iou
+from .procedural import CATEGORIES, split_identities
+
+METHODS = ("canor", "source_unchanged", "blob_skinning")
+METRICS = ("iou", "cd_l1", "cd_l2")
+
+
+@dataclass
+class EvalFrame:
+    mesh: trimesh.Trimesh  # object space
+    inside: Callable[[np.ndarray], np.ndarray]  # object-space points -> bool
+
+
+@dataclass
+class EvalSequence:
+    name: str
+    frames: list[EvalFrame]
+
+
+def procedural_test_sequences(category: str, n_identities: int, sequences_per_identity: int | None = None,
+                              max_frames: int | None = None, mesh_res: int = 128) -> list[EvalSequence]:
+    """The test split of a procedural category: the longest sequence of each test identity."""
+    cat = CATEGORIES[category]
+    n_seq = sequences_per_identity or cat.n_sequences
+    out = []
+    for identity in split_identities(n_identities)["test"]:
+        seq = max(range(n_seq), key=lambda s: cat.sequence_spec(identity, s).n_frames)
+        n = cat.sequence_spec(identity, seq).n_frames
+        n = min(n, max_frames) if max_frames else n
+        frames = []
+        for t in range(n):
+            sdf = cat.frame_sdf(identity, seq, t)
+            inside = lambda p, sdf=sdf: (sdf(torch.from_numpy(np.asarray(p, np.float64))) < 0).numpy()  # noqa: E731
+            frames.append(EvalFrame(sdf_frame_mesh(sdf, SampleSpec(mesh_res=mesh_res)), inside))
+        out.append(EvalSequence(f"{category}/id{identity:03d}/seq{seq}", frames))
+    return out
+
+
+def _scores(pred_inside: np.ndarray, pred_surface: np.ndarray, true_inside: np.ndarray,
+            true_surface: np.ndarray) -> dict[str, float]:
+    return {"iou": volumetric_iou(pred_inside, true_inside), **chamfer(pred_surface, true_surface)}
+
+
+def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None = None, resolution: int = 128,
+                      seed: int = 0) -> dict[str, dict[str, float]]:
+    """Mean metrics over the targets of one sequence, per method."""
+    source = seq.frames[0]
+    norm = Normalization.of_points(np.asarray(source.mesh.vertices))
+    probe = iou_points(IOU_POINTS, seed)  # normalized space
+    probe_obj = norm.to_object(probe)
+    rig = rigger.rig(source.mesh, seed=seed)
+    src_inside = source.inside(probe_obj)
+    src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))
+    rest_verts = norm.to_normalized(source.mesh.vertices)
+    targets = list(range(1, len(seq.frames)))
+    if max_targets and len(targets) > max_targets:
+        targets = sorted(set(np.linspace(1, len(seq.frames) - 1, max_targets).round().astype(int).tolist()))
+    per_method: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS}
+    for t in targets:
+        target = seq.frames[t]
+        true_inside = target.inside(probe_obj)
+        true_surface = norm.to_normalized(surface_samples(target.mesh, CHAMFER_POINTS, seed + 2 + t))
+        pose = rigger.pose_of(target.mesh, rig, seed=seed)
+        tokens = rigger.decode(rig, pose)
+        pred_inside = rigger.occupancy(rig, probe_obj, tokens=tokens) > 0.5
+        mesh = rigger.repose(rig, pose, resolution=resolution)
+        pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, seed + 3)) if len(mesh.faces)
+                        else np.zeros((0, 3)))
+        per_method["canor"].append(_scores(pred_inside, pred_surface, true_inside, true_surface))
+        per_method["source_unchanged"].append(_scores(src_inside, src_surface, true_inside, true_surface))
+        skinned = trimesh.Trimesh(blob_skinning(rest_verts, rig.blobs, rigger.posed_blobs(rig, pose).to("cpu")),
+                                  source.mesh.faces, process=False)
+        per_method["blob_skinning"].append(_scores(winding_inside(skinned, probe), surface_samples(skinned, CHAMFER_POINTS,
+                                                   seed + 4), true_inside, true_surface))
+    return {m: {k: float(np.mean([r[k] for r in rows])) for k in METRICS} | {"targets": len(rows)}
+            for m, rows in per_method.items()}
+
+
+def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | None = None, resolution: int = 128,
+             log=print) -> dict:
+    """Per-sequence and mean metrics for every method, as a JSON-ready dict."""
+    rows = {}
+    for i, seq in enumerate(sequences, 1):
+        t0 = time.perf_counter()
+        rows[seq.name] = evaluate_sequence(rigger, seq, max_targets, resolution)
+        log(f"[eval] {i}/{len(sequences)} {seq.name}: CANOR IoU {rows[seq.name]['canor']['iou']:.4f} "
+            f"(unchanged {rows[seq.name]['source_unchanged']['iou']:.4f}) {time.perf_counter() - t0:.0f} s")
+    mean = {m: {k: float(np.mean([r[m][k] for r in rows.values()])) for k in METRICS} for m in METHODS}
+    return {"sequences": rows, "mean": mean, "protocol": {
+        "source": "frame 0", "targets": f"later frames (at most {max_targets})" if max_targets else "all later frames",
+        "iou_points": IOU_POINTS, "iou_cube": "[-1, 1]^3 normalized", "chamfer_points": CHAMFER_POINTS,
+        "mesh_resolution": resolution}}
+
+
+def markdown_table(result: dict) -> str:
+    """Rows: each sequence, then the mean; columns: each method's IoU / CD-L1 / CD-L2."""
+    names = {"canor": "CANOR", "source_unchanged": "source unchanged", "blob_skinning": "blob skinning"}
+    head = "| sequence | " + " | ".join(f"{names[m]} IoU ↑ | CD-L1 ↓ | CD-L2 ↓" for m in METHODS) + " |"
+    lines = [head, "|" + "---|" * (1 + 3 * len(METHODS))]
+    for name, row in [*result["sequences"].items(), ("**mean**", result["mean"])]:
+        cells = [f"{row[m]['iou']:.3f} | {row[m]['cd_l1']:.4f} | {row[m]['cd_l2']:.4f}" for m in METHODS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint")
+    parser.add_argument("--out", help="folder for eval.json and eval.md (default: beside the checkpoint)")
+    parser.add_argument("--max-targets", type=int, default=None, help="evenly spaced targets per sequence")
+    parser.add_argument("--resolution", type=int, default=128)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    rigger = Rigger.load(args.checkpoint, args.device)
+    tc = rigger.metadata.get("train_config")
+    if not tc:
+        print(f"error: {args.checkpoint} records no training config, so its test split is unknown", file=sys.stderr)
+        return 2
+    sequences = procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
+                                          tc.get("max_frames"))
+    result = evaluate(rigger, sequences, args.max_targets, args.resolution)
+    result["checkpoint"] = {"path": args.checkpoint, "model_id": rigger.model_id, "step": rigger.metadata.get("step")}
+    out = Path(args.out) if args.out else Path(args.checkpoint).parent
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval.json").write_text(json.dumps(result, indent=1))
+    (out / "eval.md").write_text(markdown_table(result))
+    print(markdown_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
