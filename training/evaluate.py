@@ -102,8 +102,9 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         per_method["source_unchanged"].append(_scores(src_inside, src_surface, true_inside, true_surface))
         skinned = trimesh.Trimesh(blob_skinning(rest_verts, rig.blobs, rigger.posed_blobs(rig, pose).to("cpu")),
                                   source.mesh.faces, process=False)
-        per_method["blob_skinning"].append(_scores(winding_inside(skinned, probe), surface_samples(skinned, CHAMFER_POINTS,
-                                                   seed + 4), true_inside, true_surface))
+        skinned_surface = surface_samples(skinned, CHAMFER_POINTS, seed + 4)
+        per_method["blob_skinning"].append(_scores(winding_inside(skinned, probe), skinned_surface, true_inside,
+                                                   true_surface))
     return {m: {k: float(np.mean([r[k] for r in rows])) for k in METRICS} | {"targets": len(rows)}
             for m, rows in per_method.items()}
 
