@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import zlib
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -249,3 +250,84 @@ class PairSampler:
             out["occupancy"].append(np.concatenate([seq.uniform_occ[m2, iu], seq.near_occ[m2, inn]]))
             out["grid_occupancy"].append(seq.grid_occ[m2])
         return {k: torch.from_numpy(np.stack(v).astype(np.float32)) for k, v in out.items()}
+
+
+def mesh_sequence_samples(seq, spec: SampleSpec, seed: int = 0) -> SequenceSamples:
+    """Preprocess a real mesh sequence (``training.mesh_io.MeshSequence``); the ground truth
+    is the generalized winding number, robust to meshes that are not watertight."""
+    from .geometry import winding_inside
+
+    norm = Normalization.of_points(seq.vertices[0].astype(np.float64))
+    rng = np.random.default_rng([seed, zlib.crc32(seq.name.encode())])
+    frames = []
+    for t in range(seq.n_frames):
+        mesh = seq.frame(t)
+        frames.append(preprocess_frame(mesh, lambda p, mesh=mesh: winding_inside(mesh, p), norm, spec, rng))
+    return stack_frames(seq.name, frames, norm)
+
+
+def split_mesh_sequences(sequences: list, test_identities: Sequence[str]) -> dict[str, list]:
+    """Hold out whole identities for test, and the longest clip of every other identity;
+    the second-longest clip of each remaining identity validates; the rest trains."""
+    by_identity: dict[str, list] = {}
+    for s in sequences:
+        by_identity.setdefault(s.identity, []).append(s)
+    missing = sorted(set(test_identities) - set(by_identity))
+    if missing:
+        raise ValueError(f"test identities {missing} are not in the data ({sorted(by_identity)})")
+    splits: dict[str, list] = {"train": [], "val": [], "test": []}
+    for identity, seqs in sorted(by_identity.items()):
+        seqs = sorted(seqs, key=lambda s: (-s.n_frames, s.name))
+        if identity in test_identities:
+            splits["test"] += seqs
+            continue
+        splits["test"].append(seqs[0])
+        if len(seqs) > 2:
+            splits["val"].append(seqs[1])
+            splits["train"] += seqs[2:]
+        else:
+            splits["train"] += seqs[1:]
+    if not splits["train"]:
+        raise ValueError("no sequences left to train on after holding out the test split")
+    return splits
+
+
+def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str] = (), frame_step: int = 1,
+                       max_frames: int | None = None, spec: SampleSpec | None = None,
+                       cache_dir: str | os.PathLike | None = "runs/cache", log: Callable[[str], None] = print
+                       ) -> tuple[CategoryData, dict[str, list]]:
+    """A category folder of real sequences, preprocessed (cached per sequence and settings)
+    and split. Returns the sample pools and the mesh sequences of each split."""
+    from .mesh_io import iter_category
+
+    spec = spec or SampleSpec()
+    folder = Path(folder)
+    meshes = list(iter_category(folder, frame_step, max_frames, log=log))
+    if not meshes:
+        raise ValueError(f"{folder}: no readable sequences")
+    mesh_splits = split_mesh_sequences(meshes, test_identities)
+    log(f"[data] {folder.name}: {len(meshes)} sequences of {len({m.identity for m in meshes})} identities ("
+        + ", ".join(f"{k} {len(v)}" for k, v in mesh_splits.items()) + ")")
+    splits: dict[str, list[SequenceSamples]] = {}
+    done = 0
+    for split, seqs in mesh_splits.items():
+        splits[split] = []
+        for seq in seqs:
+            digest = hashlib.sha256(seq.vertices.tobytes() + seq.faces.tobytes()).hexdigest()[:16]
+            path = (Path(cache_dir) / f"mesh-{spec.key()}" / f"{seq.name.replace('/', '--')}-{digest}.npz"
+                    if cache_dir is not None else None)
+            samples = None
+            if path is not None and path.exists():
+                try:
+                    samples = SequenceSamples.load(path)
+                except (OSError, ValueError, KeyError):
+                    path.unlink(missing_ok=True)
+            if samples is None:
+                samples = mesh_sequence_samples(seq, spec)
+                if path is not None:
+                    samples.save(path)
+            splits[split].append(samples)
+            done += 1
+            if done % 10 == 0 or done == len(meshes):
+                log(f"[data] {done}/{len(meshes)} sequences ready")
+    return CategoryData(folder.name, splits), mesh_splits

@@ -1,0 +1,91 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from training.data import SampleSpec, load_mesh_category, split_mesh_sequences
+from training.geometry import winding_inside
+from training.mesh_io import MeshSequence, SequenceError, iter_category, read_anime, read_frame_folder, write_anime
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "quaternius"
+
+
+def sphere_frames(n=3):
+    base = trimesh.creation.icosphere(2, radius=0.3)
+    verts = np.stack([base.vertices * [1 + 0.2 * t, 1, 1] for t in range(n)]).astype(np.float32)
+    return verts, np.asarray(base.faces)
+
+
+def test_anime_round_trip(tmp_path):
+    verts, faces = sphere_frames()
+    write_anime(tmp_path / "blob.anime", verts, faces)
+    seq = read_anime(tmp_path / "blob.anime")
+    assert seq.n_frames == 3 and np.allclose(seq.vertices, verts, atol=1e-6) and np.array_equal(seq.faces, faces)
+    (tmp_path / "cut.anime").write_bytes((tmp_path / "blob.anime").read_bytes()[:-10])
+    with pytest.raises(SequenceError, match="cut.anime"):
+        read_anime(tmp_path / "cut.anime")
+
+
+def test_frame_folder_and_category_skip_bad_items(tmp_path):
+    verts, faces = sphere_frames()
+    good = tmp_path / "cat" / "squash"
+    good.mkdir(parents=True)
+    for t in range(3):
+        trimesh.Trimesh(verts[t], faces).export(good / f"frame_{t:03d}.obj")
+    bad = tmp_path / "cat" / "broken"
+    bad.mkdir()
+    trimesh.Trimesh(verts[0], faces).export(bad / "a.obj")
+    trimesh.creation.box().export(bad / "b.obj")  # another vertex count
+    (tmp_path / "cat" / "junk.anime").write_bytes(b"xx")
+    seq = read_frame_folder(good)
+    assert seq.n_frames == 3 and seq.identity == "squash"
+    messages = []
+    seqs = list(iter_category(tmp_path / "cat", log=messages.append))
+    assert [s.name for s in seqs] == ["squash"]
+    assert any("b.obj" in m for m in messages) and any("junk.anime" in m for m in messages)
+
+
+def test_nan_and_empty_sequences_are_rejected():
+    with pytest.raises(SequenceError, match="NaN"):
+        MeshSequence("x", "x", np.full((1, 4, 3), np.nan, np.float32), np.array([[0, 1, 2]])).validate()
+    with pytest.raises(SequenceError, match="faces"):
+        MeshSequence("x", "x", np.zeros((1, 4, 3), np.float32), np.zeros((0, 3), np.int64)).validate()
+
+
+def test_winding_numbers_match_containment_and_survive_a_hole():
+    sphere = trimesh.creation.icosphere(3, radius=0.5)
+    pts = np.random.default_rng(0).uniform(-0.7, 0.7, (5000, 3))
+    truth = np.linalg.norm(pts, axis=1) < 0.5
+    off_surface = np.abs(np.linalg.norm(pts, axis=1) - 0.5) > 0.02
+    assert (winding_inside(sphere, pts) == truth)[off_surface].all()
+    holed = trimesh.Trimesh(sphere.vertices, sphere.faces[10:])  # ten faces missing: not watertight
+    assert not holed.is_watertight
+    assert (winding_inside(holed, pts) == truth)[off_surface].mean() > 0.99
+
+
+def test_splits_hold_out_identities_and_longest_clips():
+    def seq(name, n):
+        return MeshSequence(name, name.split("/")[0], np.zeros((n, 4, 3), np.float32), np.array([[0, 1, 2]]))
+    seqs = [seq("A/walk", 10), seq("A/run", 30), seq("A/idle", 20), seq("A/jump", 5), seq("B/walk", 7), seq("B/x", 3)]
+    s = split_mesh_sequences(seqs, ["B"])
+    assert [x.name for x in s["test"]] == ["A/run", "B/walk", "B/x"]
+    assert [x.name for x in s["val"]] == ["A/idle"] and [x.name for x in s["train"]] == ["A/walk", "A/jump"]
+    with pytest.raises(ValueError, match="not in the data"):
+        split_mesh_sequences(seqs, ["C"])
+
+
+@pytest.mark.skipif(not (DATA / "animals" / "Fox.glb").exists(), reason="shared data not present")
+def test_animated_glb_clips_through_blender(tmp_path):
+    cat = tmp_path / "animals"
+    cat.mkdir()
+    (cat / "Fox.glb").symlink_to(DATA / "animals" / "Fox.glb")
+    data, meshes = load_mesh_category(cat, frame_step=8, max_frames=3, cache_dir=tmp_path / "cache",
+                                      spec=SampleSpec(n_surface=256, n_uniform=256, n_near=256), log=lambda m: None)
+    names = [s.name for split in meshes.values() for s in split]
+    assert "Fox/Walk" in names and len(names) == 12  # one sequence per clip, nothing else
+    walk = next(s for split in meshes.values() for s in split if s.name == "Fox/Walk")
+    assert walk.vertices.shape[1] == 3752  # the Fox mesh without the bone-display Icosphere
+    assert np.abs(walk.vertices[1] - walk.vertices[0]).max() > 1e-3  # clips are evaluated per frame
+    pools = data.splits["train"][0]
+    assert 0 < pools.near_occ.mean() < 1 and pools.grid_occ.max() > 0.3
