@@ -68,6 +68,18 @@ def procedural_test_sequences(category: str, n_identities: int, sequences_per_id
     return out
 
 
+def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max_frames: int | None = None,
+                        log=print) -> list[EvalSequence]:
+    """The test split of a real category folder (see ``training.data.split_mesh_sequences``)."""
+    from .data import load_mesh_category
+    _, splits = load_mesh_category(data_dir, test_identities, frame_step, max_frames, log=log)
+    out = []
+    for seq in splits["test"]:
+        frames = [seq.frame(t) for t in range(seq.n_frames)]
+        out.append(EvalSequence(seq.name, [EvalFrame(m, lambda p, m=m: winding_inside(m, p)) for m in frames]))
+    return out
+
+
 def _scores(pred_inside: np.ndarray, pred_surface: np.ndarray, true_inside: np.ndarray,
             true_surface: np.ndarray) -> dict[str, float]:
     return {"iou": volumetric_iou(pred_inside, true_inside), **chamfer(pred_surface, true_surface)}
@@ -149,8 +161,12 @@ def main(argv: list[str] | None = None) -> int:
     if not tc:
         print(f"error: {args.checkpoint} records no training config, so its test split is unknown", file=sys.stderr)
         return 2
-    sequences = procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
-                                          tc.get("max_frames"))
+    if tc.get("data_dir"):
+        sequences = mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
+                                        tc.get("max_frames"))
+    else:
+        sequences = procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
+                                              tc.get("max_frames"))
     result = evaluate(rigger, sequences, args.max_targets, args.resolution)
     result["checkpoint"] = {"path": args.checkpoint, "model_id": rigger.model_id, "step": rigger.metadata.get("step")}
     out = Path(args.out) if args.out else Path(args.checkpoint).parent

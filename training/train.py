@@ -30,7 +30,7 @@ import torch.distributed as dist
 
 from canor_core import PRESETS, CanorConfig, CanorModel, load_checkpoint, save_checkpoint
 
-from .data import CategoryData, PairSampler, load_procedural
+from .data import CategoryData, PairSampler, load_mesh_category, load_procedural
 from .losses import canor_loss
 from .state import load_train_state, save_train_state
 
@@ -42,6 +42,9 @@ class TrainConfig:
     preset: str = "tiny"  # model preset (canor_core.PRESETS), refined by `model`
     model: dict = field(default_factory=dict)  # CanorConfig field overrides, e.g. {"dim": 128}
     category: str = "quadruped"  # a procedural category (training.procedural.CATEGORIES)
+    data_dir: str | None = None  # or a folder of real sequences (training.mesh_io); then category = its name
+    test_identities: list = field(default_factory=list)  # real data: identities held out whole for test
+    frame_step: int = 1  # real data: keep every n-th frame of each clip
     n_identities: int = 20  # identities generated; split 80/10/10 by identity
     sequences_per_identity: int | None = None  # default: the category's own count
     max_frames: int | None = 24  # frames kept per sequence (None: all)
@@ -210,6 +213,15 @@ def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) ->
     return {"val_iou": float(np.mean(ious)), "val_iou_unchanged": float(np.mean(unchanged))}
 
 
+def load_data(cfg: TrainConfig, log=print) -> CategoryData:
+    if cfg.data_dir:
+        data, _ = load_mesh_category(cfg.data_dir, cfg.test_identities, cfg.frame_step, cfg.max_frames,
+                                     cache_dir=cfg.cache_dir, log=log)
+        return data
+    return load_procedural(cfg.category, cfg.n_identities, cfg.sequences_per_identity, cfg.max_frames,
+                           cache_dir=cfg.cache_dir, workers=cfg.data_workers, log=log)
+
+
 def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[str, Any]:
     """Run (or resume) training; returns a summary. ``stop_after`` ends the process early
     after that many steps, as an interruption would (for tests of resuming)."""
@@ -226,8 +238,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     data = None
     for turn in ((0,), tuple(range(1, env.world))):  # rank 0 fills the cache, then the others read it
         if env.rank in turn:
-            data = load_procedural(cfg.category, cfg.n_identities, cfg.sequences_per_identity, cfg.max_frames,
-                                   cache_dir=cfg.cache_dir, workers=cfg.data_workers, log=say)
+            data = load_data(cfg, log=say)
         env.barrier()
 
     model = CanorModel(model_cfg).to(env.device)
@@ -262,7 +273,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             states = gathered
         if not env.main:
             return
-        meta = {"category": cfg.category, "train_config": cfg.to_dict(), "step": step_done,
+        meta = {"category": data.category, "train_config": cfg.to_dict(), "step": step_done,
                 "data": data.summary(), "history": history[-1:] if history else []}
         save_checkpoint(ckpt_path, model, meta)
         save_train_state(state_path, opt, {"step": step_done, "scheduler": sched.state_dict(),
