@@ -28,7 +28,7 @@ from canor_core.meshing import coarse_to_fine_lattice, lattice_to_mesh
 
 from .procedural import CATEGORIES, split_identities
 
-PREPROCESS_VERSION = 2  # bump when preprocessing changes, so old caches are not reused
+PREPROCESS_VERSION = 3  # bump when preprocessing changes, so old caches are not reused
 Inside = Callable[[np.ndarray], np.ndarray]  # object-space points (Q, 3) -> bool (Q,)
 
 
@@ -88,15 +88,21 @@ class SequenceSamples:
         return cls(**fields)
 
 
+def uniform_pool(spec: SampleSpec, rng: np.random.Generator) -> np.ndarray:
+    """Uniform points in the decoder's cube, drawn once per sequence and shared by its frames,
+    so that any two frames (source unchanged vs target) compare at the same points."""
+    return rng.uniform(-spec.half_extent, spec.half_extent, (spec.n_uniform, 3))
+
+
 def preprocess_frame(mesh: trimesh.Trimesh, inside: Inside, norm: Normalization, spec: SampleSpec,
-                     rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Sample pools of one frame. ``mesh`` gives the surface, ``inside`` the ground truth."""
+                     rng: np.random.Generator, uniform: np.ndarray) -> dict[str, np.ndarray]:
+    """Sample pools of one frame. ``mesh`` gives the surface, ``inside`` the ground truth,
+    ``uniform`` the sequence's uniform points (normalized space)."""
     surf = norm.to_normalized(surface_samples(mesh, spec.n_surface + spec.n_near, int(rng.integers(2**31))))
     surface, seeds = surf[:spec.n_surface], surf[spec.n_surface:]
     sigma = np.repeat(spec.near_sigmas, -(-spec.n_near // len(spec.near_sigmas)))[:spec.n_near, None]
     near = seeds + rng.normal(size=seeds.shape) * sigma
     h = spec.half_extent
-    uniform = rng.uniform(-h, h, (spec.n_uniform, 3))
     cell = 2 * h / spec.grid_res
     sub = (np.arange(spec.grid_sub) + 0.5) / spec.grid_sub * cell - cell / 2
     offsets = np.stack(np.meshgrid(sub, sub, sub, indexing="ij"), -1).reshape(-1, 3)
@@ -129,6 +135,7 @@ def procedural_sequence(category: str, identity: int, sequence: int, spec: Sampl
     n = cat.sequence_spec(identity, sequence).n_frames
     n = min(n, max_frames) if max_frames else n
     rng = np.random.default_rng([identity, sequence, 99])
+    uniform = uniform_pool(spec, rng)
     frames, norm = [], None
     with torch.no_grad():
         for t in range(n):
@@ -137,7 +144,7 @@ def procedural_sequence(category: str, identity: int, sequence: int, spec: Sampl
             if norm is None:
                 norm = Normalization.of_points(np.asarray(mesh.vertices))
             inside = lambda p, sdf=sdf: (sdf(torch.from_numpy(p)) < 0).numpy()  # noqa: E731
-            frames.append(preprocess_frame(mesh, inside, norm, spec, rng))
+            frames.append(preprocess_frame(mesh, inside, norm, spec, rng, uniform))
     return stack_frames(f"{category}/id{identity:03d}/seq{sequence}", frames, norm)
 
 
@@ -259,10 +266,11 @@ def mesh_sequence_samples(seq, spec: SampleSpec, seed: int = 0) -> SequenceSampl
 
     norm = Normalization.of_points(seq.vertices[0].astype(np.float64))
     rng = np.random.default_rng([seed, zlib.crc32(seq.name.encode())])
+    uniform = uniform_pool(spec, rng)
     frames = []
     for t in range(seq.n_frames):
         mesh = seq.frame(t)
-        frames.append(preprocess_frame(mesh, lambda p, mesh=mesh: winding_inside(mesh, p), norm, spec, rng))
+        frames.append(preprocess_frame(mesh, lambda p, mesh=mesh: winding_inside(mesh, p), norm, spec, rng, uniform))
     return stack_frames(seq.name, frames, norm)
 
 

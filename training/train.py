@@ -188,27 +188,32 @@ def weights_digest(model: torch.nn.Module) -> str:
 
 @torch.no_grad()
 def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) -> dict[str, float]:
-    """The evaluation protocol on the validation sequences' sample pools: frame 0 is the
-    source, later frames the targets. IoU over the target's uniform and near-surface pools
-    (a training-time gauge; ``training.evaluate`` computes the paper's metrics on meshes),
-    next to the same model decoding the source in its own pose ("unchanged")."""
+    """The evaluation protocol on the validation sequences' pools: frame 0 is the source,
+    later frames the targets; volumetric IoU at the sequence's uniform points in the
+    decoder's cube (a cheap gauge; ``training.evaluate`` computes the paper's metrics),
+    next to the source left unchanged, measured at the same points."""
     model.eval()
     n_p = model.cfg.n_points
     rng = np.random.default_rng(0)
     ious, unchanged = [], []
+
+    def iou(a: np.ndarray, b: np.ndarray) -> float:
+        return float((a & b).sum() / max((a | b).sum(), 1))
+
     for seq in data.splits["val"]:
+        if seq.n_frames < 2:
+            continue
         src = torch.from_numpy(seq.surface[0, rng.choice(seq.surface.shape[1], n_p, replace=False)])[None].to(device)
         enc = model.encode(src)
         targets = np.linspace(1, seq.n_frames - 1, min(cfg.val_frames, seq.n_frames - 1)).round().astype(int)
-        decoded_src = model.decode(enc["blobs"], enc["features"])["tokens"]
-        for t in targets:
+        for t in sorted(set(targets.tolist())):
             tgt = torch.from_numpy(seq.surface[t, rng.choice(seq.surface.shape[1], n_p, replace=False)])[None]
             blobs = enc["blobs"].with_pose(**model.encode(tgt.to(device))["blobs"].pose())
-            q = torch.from_numpy(np.concatenate([seq.uniform[t], seq.near[t]]))[None].to(device)
-            truth = np.concatenate([seq.uniform_occ[t], seq.near_occ[t]]) > 0.5
-            for tokens, out in ((model.decode(blobs, enc["features"])["tokens"], ious), (decoded_src, unchanged)):
-                pred = (model.occupancy(tokens, q)[0] > 0).cpu().numpy()
-                out.append((pred & truth).sum() / max((pred | truth).sum(), 1))
+            tokens = model.decode(blobs, enc["features"])["tokens"]
+            pred = (model.occupancy(tokens, torch.from_numpy(seq.uniform[t])[None].to(device))[0] > 0).cpu().numpy()
+            truth = seq.uniform_occ[t] > 0.5
+            ious.append(iou(pred, truth))
+            unchanged.append(iou(seq.uniform_occ[0] > 0.5, truth))
     model.train()
     return {"val_iou": float(np.mean(ious)), "val_iou_unchanged": float(np.mean(unchanged))}
 
@@ -309,7 +314,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             t0, last_log, losses, step_losses = time.perf_counter(), step, [], []
         if env.main and (step % cfg.eval_every == 0 or step == cfg.steps):
             metrics = validate(model, data, cfg, env.device)
-            say(f"[val] step {step} IoU {metrics['val_iou']:.4f} (source decoded unchanged "
+            say(f"[val] step {step} IoU {metrics['val_iou']:.4f} (source unchanged "
                 f"{metrics['val_iou_unchanged']:.4f})")
             if history:
                 history[-1].update(metrics)
