@@ -3,8 +3,8 @@
     python benchmarks/inference.py                      # default config, briefly fitted toy
     python benchmarks/inference.py --checkpoint m.safetensors --mesh shape.obj
 
-Without a checkpoint, the default-size network is fitted for a few seconds to an analytic
-toy quadruped so that it decodes a surface of realistic complexity (the query counts of
+Without a checkpoint, the default-size network is fitted for about a minute to the analytic
+toy quadruped (training.toy) so that it decodes a surface of realistic complexity (the query counts of
 coarse-to-fine meshing depend on the surface, so an untrained network would flatter it).
 Times are medians of repeated runs; compare ratios within one run, not across machines.
 """
@@ -25,9 +25,8 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import CanorConfig, CanorModel, Rigger  # noqa: E402
-from canor_core.inference import surface_samples  # noqa: E402
 from canor_core.meshing import coarse_to_fine_lattice, dense_lattice, lattice_to_mesh  # noqa: E402
-from canor_core.shapes import sdf_to_mesh, toy_quadruped_sdf  # noqa: E402
+from training.toy import fit_toy, toy_rest  # noqa: E402
 
 
 def peak_rss_mb() -> float:
@@ -41,28 +40,6 @@ def timed(fn, repeats: int):
         result = fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times), result
-
-
-def fit_to_toy(model: CanorModel, steps: int, seed: int = 0) -> None:
-    """A few optimizer steps on the toy's occupancy, so the decoder has a real surface."""
-    cfg = model.cfg
-    mesh = sdf_to_mesh(toy_quadruped_sdf, res=64)
-    points = torch.tensor(surface_samples(mesh, cfg.n_points, seed), dtype=torch.float32)[None]
-    gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    model.train()
-    for _ in range(steps):
-        uniform = torch.rand(1, 1024, 3, generator=gen) * 2 * cfg.half_extent - cfg.half_extent
-        near = points[:, torch.randint(0, cfg.n_points, (1024,), generator=gen)]
-        near = near + 0.02 * torch.randn(near.shape, generator=gen)
-        queries = torch.cat([uniform, near], 1)
-        labels = (toy_quadruped_sdf(queries) < 0).float()
-        loss = torch.nn.functional.binary_cross_entropy_with_logits(model(points, points, queries)["logits"],
-                                                                    labels)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    model.eval()
 
 
 def main(argv=None) -> int:
@@ -82,11 +59,11 @@ def main(argv=None) -> int:
     else:
         model = CanorModel(CanorConfig())
         t0 = time.perf_counter()
-        fit_to_toy(model, args.fit_steps)
+        fit_toy(model, args.fit_steps, lr=1e-3)
         rigger = Rigger(model)
         source = f"default config, fitted {args.fit_steps} steps to the toy ({time.perf_counter() - t0:.0f} s)"
     cfg = rigger.cfg
-    mesh = trimesh.load(args.mesh, force="mesh") if args.mesh else sdf_to_mesh(toy_quadruped_sdf, res=64)
+    mesh = trimesh.load(args.mesh, force="mesh") if args.mesh else toy_rest()
 
     print(f"model: {source}; {rigger.model.num_parameters():,} parameters; "
           f"d={cfg.dim}, blobs={cfg.n_blobs}, encoder blocks={cfg.encoder_blocks}, k={cfg.knn}, "

@@ -7,6 +7,7 @@ import torch
 from canor_core import InputError, Pose, Rig, Rigger, save_checkpoint
 from canor_core.inference import surface_samples
 from canor_core.shapes import toy_quadruped_sdf
+from training.toy import toy_pose_mesh, toy_rest
 
 
 @pytest.fixture(scope="module")
@@ -138,8 +139,7 @@ def test_reposing_with_another_frames_blobs_moves_toward_that_frame(rigger):
     """The paper's protocol in miniature: rig the rest frame, take the pose blobs of frames
     with the head lifted, and decode; the result must be closer to those frames than the
     unchanged rest shape is."""
-    from .conftest import TOY_REST, toy_pose_mesh
-    rig = rigger.rig(TOY_REST)
+    rig = rigger.rig(toy_rest())
     gains = []
     for target in [(0.0, 0.12), (1.5, 0.12), (3.0, 0.12)]:
         pose = rigger.pose_of(toy_pose_mesh(target), rig)

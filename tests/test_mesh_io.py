@@ -89,3 +89,30 @@ def test_animated_glb_clips_through_blender(tmp_path):
     assert np.abs(walk.vertices[1] - walk.vertices[0]).max() > 1e-3  # clips are evaluated per frame
     pools = data.splits["train"][0]
     assert 0 < pools.near_occ.mean() < 1 and pools.grid_occ.max() > 0.3
+
+
+def test_animated_blend_file_gives_one_sequence_per_action(tmp_path):
+    bpy = pytest.importorskip("bpy")
+    from training.mesh_io import read_animated_file
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_cube_add(size=1.0)
+    cube = bpy.context.active_object
+    actions = []
+    for name, axis in (("Up", 2), ("Side", 0)):
+        cube.animation_data_clear()
+        cube.location = (0, 0, 0)
+        cube.keyframe_insert("location", frame=1)
+        cube.location[axis] = 1.0
+        cube.keyframe_insert("location", frame=5)
+        cube.animation_data.action.name = name
+        actions.append(cube.animation_data.action)
+        cube.animation_data.action.use_fake_user = True
+    path = tmp_path / "cube.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    seqs = {s.name: s for s in read_animated_file(path)}
+    assert set(seqs) == {"cube/Up", "cube/Side"}
+    up, side = seqs["cube/Up"], seqs["cube/Side"]
+    assert up.n_frames == 5 and up.vertices.shape[1] == 8 and len(up.faces) == 12
+    assert np.allclose(up.vertices[-1] - up.vertices[0], [0, 0, 1], atol=1e-5)  # clips do not blend
+    assert np.allclose(side.vertices[-1] - side.vertices[0], [1, 0, 0], atol=1e-5)

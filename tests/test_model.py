@@ -1,8 +1,7 @@
 import torch
 
 from canor_core import Blobs, CanorModel
-
-from .conftest import fit_toy
+from training.toy import fit_toy
 
 
 def test_shapes_at_every_stage(model, cfg):
