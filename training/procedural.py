@@ -49,8 +49,8 @@ class SequenceSpec:
 
 
 class Category:
-    """A family of shapes: ``identity_params(i)`` (seeded), ``pose_params(identity, seq, t)``,
-    and ``sdf(points, identity, pose)``. Subclasses fill in the three."""
+    """A family of shapes: seeded identity parameters (``identity_ranges``), sequences and
+    their poses (``sequence_params``, ``pose_params``), and ``sdf(points, identity, pose)``."""
 
     name = "category"
     n_sequences = 3  # sequences per identity
@@ -60,8 +60,11 @@ class Category:
         # crc32, not hash(): str hashes change between processes.
         return np.random.default_rng([zlib.crc32(self.name.encode()), *key])
 
+    identity_ranges: dict[str, tuple[float, float]] = {}  # identity parameter -> (low, high)
+
     def identity_params(self, identity: int) -> dict:
-        raise NotImplementedError
+        r = self.rng(identity)
+        return {name: float(r.uniform(lo, hi)) for name, (lo, hi) in self.identity_ranges.items()}
 
     def sequence_params(self, identity: int, sequence: int) -> dict:
         raise NotImplementedError
@@ -90,14 +93,21 @@ class Category:
 class Quadruped(Category):
     name = "quadruped"
 
-    def identity_params(self, identity: int) -> dict:
-        r = self.rng(identity)
-        u = lambda lo, hi: float(r.uniform(lo, hi))  # noqa: E731
-        return {"body_len": u(0.34, 0.52), "body_r": u(0.08, 0.13), "leg_len": u(0.2, 0.34),
-                "knee": u(0.4, 0.6), "leg_r": u(0.028, 0.045), "neck_len": u(0.12, 0.22),
-                "neck_r": u(0.035, 0.06), "head_len": u(0.08, 0.16), "head_r": u(0.045, 0.075),
-                "tail_len": u(0.08, 0.22), "tail_r": u(0.012, 0.025), "width": u(0.06, 0.1),
-                "neck_angle": u(0.6, 1.1)}
+    identity_ranges = {  # each drawn uniformly, in this order
+        "body_len": (0.34, 0.52),
+        "body_r": (0.08, 0.13),
+        "leg_len": (0.2, 0.34),
+        "knee": (0.4, 0.6),
+        "leg_r": (0.028, 0.045),
+        "neck_len": (0.12, 0.22),
+        "neck_r": (0.035, 0.06),
+        "head_len": (0.08, 0.16),
+        "head_r": (0.045, 0.075),
+        "tail_len": (0.08, 0.22),
+        "tail_r": (0.012, 0.025),
+        "width": (0.06, 0.1),
+        "neck_angle": (0.6, 1.1),
+    }
 
     def sequence_params(self, identity: int, sequence: int) -> dict:
         r = self.rng(identity, sequence)
@@ -151,11 +161,14 @@ class Fish(Category):
     name = "fish"
     n_spine = 20  # spheres along the spine, blended into one smooth body
 
-    def identity_params(self, identity: int) -> dict:
-        r = self.rng(identity)
-        u = lambda lo, hi: float(r.uniform(lo, hi))  # noqa: E731
-        return {"length": u(0.7, 1.0), "girth": u(0.08, 0.14), "flat": u(0.55, 0.85),
-                "head_pos": u(0.2, 0.35), "fin_h": u(0.05, 0.12), "tail_h": u(0.1, 0.2)}
+    identity_ranges = {  # each drawn uniformly, in this order
+        "length": (0.7, 1.0),
+        "girth": (0.08, 0.14),
+        "flat": (0.55, 0.85),
+        "head_pos": (0.2, 0.35),
+        "fin_h": (0.05, 0.12),
+        "tail_h": (0.1, 0.2),
+    }
 
     def sequence_params(self, identity: int, sequence: int) -> dict:
         r = self.rng(identity, sequence)
@@ -204,11 +217,14 @@ class Laptop(Category):
     name = "laptop"
     frame_range = (12, 36)
 
-    def identity_params(self, identity: int) -> dict:
-        r = self.rng(identity)
-        u = lambda lo, hi: float(r.uniform(lo, hi))  # noqa: E731
-        return {"width": u(0.7, 1.0), "depth": u(0.45, 0.65), "base_h": u(0.03, 0.06),
-                "lid_h": u(0.015, 0.03), "lid_depth": u(0.85, 1.0), "round": u(0.003, 0.012)}
+    identity_ranges = {  # each drawn uniformly, in this order
+        "width": (0.7, 1.0),
+        "depth": (0.45, 0.65),
+        "base_h": (0.03, 0.06),
+        "lid_h": (0.015, 0.03),
+        "lid_depth": (0.85, 1.0),
+        "round": (0.003, 0.012),
+    }
 
     def sequence_params(self, identity: int, sequence: int) -> dict:
         r = self.rng(identity, sequence)
