@@ -62,3 +62,14 @@ def test_preprocessed_sequence_is_normalized_by_its_first_frame():
     assert np.allclose((verts.max(0) + verts.min(0)) / 2, 0, atol=1e-6)  # centered
     assert np.abs(seq.surface[0]).max() <= 0.5 + 1e-5
     assert 0 < seq.near_occ.mean() < 1 and seq.grid_occ.max() > 0.5
+
+
+def test_pair_sampler_batches_and_rejects_oversized_requests():
+    from training.data import PairSampler
+    seq = procedural_sequence("fish", 0, 0, SampleSpec(n_surface=300, n_uniform=300, n_near=300, mesh_res=64),
+                              max_frames=2)
+    batch = PairSampler([seq], n_points=128, n_queries=200).batch(3, alpha_ns=0.5)
+    assert batch["source"].shape == (3, 128, 3) and batch["queries"].shape == (3, 200, 3)
+    assert batch["grid_occupancy"].shape == (3, 512)
+    with pytest.raises(ValueError, match="exceed"):
+        PairSampler([seq], n_points=1000, n_queries=200)

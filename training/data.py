@@ -230,6 +230,10 @@ class PairSampler:
     def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0):
         if not sequences:
             raise ValueError("no sequences to sample from")
+        pools = min(min(s.surface.shape[1], s.uniform.shape[1], s.near.shape[1]) for s in sequences)
+        if max(n_points, n_queries) > pools:
+            raise ValueError(f"{n_points} points and {n_queries} queries per pair exceed the {pools} samples "
+                             "a frame keeps; lower them or preprocess with a larger SampleSpec")
         self.sequences = list(sequences)
         self.n_points, self.n_queries = n_points, n_queries
         weights = np.array([s.n_frames for s in self.sequences], dtype=np.float64)

@@ -215,6 +215,8 @@ def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) ->
             ious.append(iou(pred, truth))
             unchanged.append(iou(seq.uniform_occ[0] > 0.5, truth))
     model.train()
+    if not ious:  # no validation sequence with two frames or more
+        return {"val_iou": float("nan"), "val_iou_unchanged": float("nan")}
     return {"val_iou": float(np.mean(ious)), "val_iou_unchanged": float(np.mean(unchanged))}
 
 
