@@ -32,6 +32,18 @@ def grid_points(res: int, half_extent: float, device=None, dtype=torch.float32) 
     return torch.stack([gx, gy, gz], dim=-1).reshape(-1, 3)  # (res³, 3)
 
 
+def grid_cell_samples(res: int, half_extent: float, sub: int, dtype=torch.float32) -> torch.Tensor:
+    """sub³ evenly spaced points inside each cell of ``grid_points`` (same cell order), for
+    the occupancy fraction of a cell (the voxel regularizer's target).
+
+    Shapes: -> (res³, sub³, 3)
+    """
+    cell = 2.0 * half_extent / res
+    offsets = (torch.arange(sub, dtype=dtype) + 0.5) / sub * cell - cell / 2  # (sub,)
+    o = torch.stack(torch.meshgrid(offsets, offsets, offsets, indexing="ij"), -1).reshape(-1, 3)  # (sub³, 3)
+    return grid_points(res, half_extent, dtype=dtype)[:, None, :] + o[None]
+
+
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """Rotation matrices of unit quaternions (w, x, y, z); q need not be normalized.
 

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 import trimesh
 
-from canor_core.geometry import grid_points
+from canor_core.geometry import grid_cell_samples
 from canor_core.inference import Normalization, surface_samples
 from canor_core.meshing import coarse_to_fine_lattice, lattice_to_mesh
 
@@ -102,17 +102,13 @@ def preprocess_frame(mesh: trimesh.Trimesh, inside: Inside, norm: Normalization,
     surface, seeds = surf[:spec.n_surface], surf[spec.n_surface:]
     sigma = np.repeat(spec.near_sigmas, -(-spec.n_near // len(spec.near_sigmas)))[:spec.n_near, None]
     near = seeds + rng.normal(size=seeds.shape) * sigma
-    h = spec.half_extent
-    cell = 2 * h / spec.grid_res
-    sub = (np.arange(spec.grid_sub) + 0.5) / spec.grid_sub * cell - cell / 2
-    offsets = np.stack(np.meshgrid(sub, sub, sub, indexing="ij"), -1).reshape(-1, 3)
-    grid = grid_points(spec.grid_res, h, dtype=torch.float64).numpy()
-    grid_pts = (grid[:, None, :] + offsets[None]).reshape(-1, 3)  # (G·sub³, 3)
+    cells = grid_cell_samples(spec.grid_res, spec.half_extent, spec.grid_sub, dtype=torch.float64)  # (G, sub³, 3)
+    grid_pts = cells.reshape(-1, 3).numpy()  # (G·sub³, 3)
     queries = np.concatenate([uniform, near, grid_pts])
     occ = inside(norm.to_object(queries)).astype(np.float32)
     n_u, n_n = spec.n_uniform, spec.n_near
     return {"surface": surface, "uniform": uniform, "uniform_occ": occ[:n_u], "near": near,
-            "near_occ": occ[n_u:n_u + n_n], "grid_occ": occ[n_u + n_n:].reshape(len(grid), -1).mean(1)}
+            "near_occ": occ[n_u:n_u + n_n], "grid_occ": occ[n_u + n_n:].reshape(len(cells), -1).mean(1)}
 
 
 def stack_frames(name: str, frames: list[dict[str, np.ndarray]], norm: Normalization) -> SequenceSamples:
@@ -148,20 +144,26 @@ def procedural_sequence(category: str, identity: int, sequence: int, spec: Sampl
     return stack_frames(f"{category}/id{identity:03d}/seq{sequence}", frames, norm)
 
 
+def cached(path: Path | None, build: Callable[[], SequenceSamples]) -> SequenceSamples:
+    """The samples stored at ``path``, or ``build()`` them and store them there (no cache
+    when path is None). A damaged cache entry is rebuilt, never trusted."""
+    if path is not None and path.exists():
+        try:
+            return SequenceSamples.load(path)
+        except (OSError, ValueError, KeyError):
+            path.unlink(missing_ok=True)
+    samples = build()
+    if path is not None:
+        samples.save(path)
+    return samples
+
+
 def _cached_procedural(args) -> SequenceSamples:
     category, identity, sequence, spec, max_frames, cache_dir = args
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"{category}-{spec.key()}-f{max_frames or 0}" / f"id{identity:03d}-seq{sequence}.npz"
-        if path.exists():
-            try:
-                return SequenceSamples.load(path)
-            except (OSError, ValueError, KeyError):
-                path.unlink(missing_ok=True)  # a damaged cache entry is rebuilt, never trusted
-    samples = procedural_sequence(category, identity, sequence, spec, max_frames)
-    if path is not None:
-        samples.save(path)
-    return samples
+    return cached(path, lambda: procedural_sequence(category, identity, sequence, spec, max_frames))
 
 
 @dataclass
@@ -328,17 +330,7 @@ def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str]
             digest = hashlib.sha256(seq.vertices.tobytes() + seq.faces.tobytes()).hexdigest()[:16]
             path = (Path(cache_dir) / f"mesh-{spec.key()}" / f"{seq.name.replace('/', '--')}-{digest}.npz"
                     if cache_dir is not None else None)
-            samples = None
-            if path is not None and path.exists():
-                try:
-                    samples = SequenceSamples.load(path)
-                except (OSError, ValueError, KeyError):
-                    path.unlink(missing_ok=True)
-            if samples is None:
-                samples = mesh_sequence_samples(seq, spec)
-                if path is not None:
-                    samples.save(path)
-            splits[split].append(samples)
+            splits[split].append(cached(path, lambda seq=seq: mesh_sequence_samples(seq, spec)))
             done += 1
             if done % 10 == 0 or done == len(meshes):
                 log(f"[data] {done}/{len(meshes)} sequences ready")

@@ -11,7 +11,7 @@ import torch
 import trimesh
 
 from canor_core import CanorModel
-from canor_core.geometry import grid_points
+from canor_core.geometry import grid_cell_samples
 from canor_core.inference import Normalization, surface_samples
 from canor_core.shapes import sdf_to_mesh, toy_quadruped_sdf
 
@@ -55,10 +55,7 @@ def toy_frames(n_points: int, poses=((0.0, 0.0),), seed: int = 0) -> list[torch.
 
 def toy_grid_occupancy(cfg, pose, sub: int = 4) -> torch.Tensor:
     """Fraction of each decoder grid cell inside the toy, from sub³ samples a cell. (1, G)"""
-    cell = 2 * cfg.half_extent / cfg.grid_res
-    offsets = (torch.arange(sub) + 0.5) / sub * cell - cell / 2
-    o = torch.stack(torch.meshgrid(offsets, offsets, offsets, indexing="ij"), -1).reshape(-1, 3)
-    pts = grid_points(cfg.grid_res, cfg.half_extent)[:, None, :] + o[None]  # (G, sub³, 3)
+    pts = grid_cell_samples(cfg.grid_res, cfg.half_extent, sub)  # (G, sub³, 3)
     return (toy_sdf_normalized(pts, pose) < 0).float().mean(-1)[None]
 
 
