@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ import trimesh
 
 from .blobs import Blobs
 from .checkpoint import load_checkpoint
+from .deform import SurfaceTracker
 from .errors import InputError
 from .meshing import extract_mesh
 from .model import CanorModel
@@ -206,6 +208,26 @@ def surface_samples(shape: ShapeInput, n: int, seed: int) -> np.ndarray:
     return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
 
 
+MODELS_DIR = Path(__file__).parent / "models"
+
+
+def bundled_models() -> dict[str, Path]:
+    """The trained models that ship with canor_core, by category name."""
+    return {p.stem: p for p in sorted(MODELS_DIR.glob("*.safetensors"))}
+
+
+def resolve_model(name_or_path: str | os.PathLike) -> Path:
+    """A bundled model's name ("quadruped") or a checkpoint path -> the checkpoint file."""
+    path = Path(name_or_path)
+    if path.exists() or path.suffix or len(path.parts) > 1:
+        return path  # a path; load_checkpoint reports a missing file by name
+    models = bundled_models()
+    if str(name_or_path) not in models:
+        raise InputError(f"no bundled model named {str(name_or_path)!r}; bundled: "
+                         f"{', '.join(models) or 'none'} (or give a checkpoint file's path)")
+    return models[str(name_or_path)]
+
+
 def resolve_device(device: str | torch.device) -> torch.device:
     device = torch.device(device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -234,8 +256,9 @@ class Rigger:
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> Rigger:
-        """Load a checkpoint file (CPU by default; 'cuda' or 'mps' when asked)."""
-        path = Path(path)
+        """Load a bundled model by name (``bundled_models()``) or a checkpoint file (CPU by
+        default; 'cuda' or 'mps' when asked)."""
+        path = resolve_model(path)
         device = resolve_device(device)
         model, metadata = load_checkpoint(path, device)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
@@ -323,6 +346,31 @@ class Rigger:
         mesh.vertices = rig.normalization.to_object(mesh.vertices)
         return mesh
 
+    def tracker(self, rig: Rig, vertices: np.ndarray, faces: np.ndarray | None = None,
+                **options: Any) -> Callable[[Pose | None], np.ndarray]:
+        """A function re-posing one object-space mesh (the user's own vertices) per pose:
+        blob skinning, then tracking onto the decoded surface (``canor_core.deform``).
+        ``options`` go to ``SurfaceTracker`` (``iterations=0`` for skinning only).
+
+        Shapes: vertices (V, 3), faces (F, 3); the function maps a pose to (V, 3).
+        """
+        self._check_rig(rig)
+        verts = _finite_array(vertices, "mesh vertices", (-1, 3))
+        if faces is not None:
+            faces = np.asarray(faces, np.int64).reshape(-1, 3)
+            if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
+                raise InputError("mesh faces index vertices that do not exist")
+        norm = rig.normalization
+        track = SurfaceTracker(norm.to_normalized(verts), faces, rig.blobs, c=self.cfg.kernel_c, **options)
+
+        @torch.no_grad()
+        def repose_vertices(pose: Pose | None) -> np.ndarray:
+            posed = self.posed_blobs(rig, pose)
+            field = self.field(self.model.decode(posed, self.features(rig))["tokens"]) if track.iterations else None
+            return norm.to_object(track(posed, field))
+
+        return repose_vertices
+
     def field(self, tokens: torch.Tensor):
         """Occupancy logits of decoded tokens as a function of normalized points (Q, 3)."""
         def logits(points: torch.Tensor) -> torch.Tensor:
@@ -331,5 +379,5 @@ class Rigger:
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Rigger:
-    """Load a checkpoint into a ``Rigger`` (see ``Rigger.load``)."""
+    """Load a bundled model by name, or a checkpoint file, into a ``Rigger`` (see ``Rigger.load``)."""
     return Rigger.load(path, device)

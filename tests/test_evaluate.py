@@ -4,8 +4,8 @@ import numpy as np
 import torch
 
 from canor_core import Blobs, Rigger
+from canor_core.deform import blob_skinning
 from training.evaluate import evaluate, markdown_table, procedural_test_sequences
-from training.geometry import blob_skinning
 
 
 def blobs(x, r=None):

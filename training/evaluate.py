@@ -26,10 +26,11 @@ import torch
 import trimesh
 
 from canor_core import Rigger
+from canor_core.deform import blob_skinning
 from canor_core.inference import Normalization, surface_samples
 
 from .data import SampleSpec, sdf_frame_mesh
-from .geometry import blob_skinning, winding_inside
+from .geometry import winding_inside
 from .metrics import CHAMFER_POINTS, IOU_POINTS, chamfer, iou_points, volumetric_iou
 from .procedural import CATEGORIES, split_identities
 

@@ -1,0 +1,151 @@
+"""Moving a given mesh with the blobs: blob skinning and surface tracking.
+
+The decoder's marching-cubes mesh changes topology every frame. Animators want their own
+mesh (UVs, materials, vertex groups) re-posed instead, vertex by vertex:
+
+1. **Blob skinning**: each vertex follows the blobs' rigid motions (with the radius edit
+   as a scale about the blob's center), blended with the rest kernel weights normalized
+   over blobs. No decoder; also the evaluation's "blob skinning" baseline.
+2. **Surface tracking**: the skinned vertices are pulled onto the decoded surface (logit 0)
+   by clamped Newton steps along the occupancy gradient, and the pull is smoothed over the
+   mesh's edges so neighbouring vertices move together.
+
+Everything here works in the model's normalized space; ``Rigger.tracker`` wraps it for
+object space.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import scipy.sparse
+import torch
+
+from .blobs import Blobs
+from .geometry import quaternion_to_matrix
+from .voxelize import blob_local_coords
+
+__all__ = ["SurfaceTracker", "blob_skinning", "skinning_weights"]
+
+
+def skinning_weights(points: torch.Tensor, rest: Blobs, c: float = 1.0) -> torch.Tensor:
+    """Rest kernel weights normalized over blobs, w̄_j = w_j / Σ_k w_k.
+
+    Computed as a softmax of log-weights, so points far from every blob (whose weights all
+    underflow) still get the blob whose kernel reaches them best instead of NaN.
+
+    Shapes: points (V, 3), rest (1, K) -> (V, K)
+    """
+    local = blob_local_coords(points, rest.x.to(points), rest.r.to(points), rest.s.to(points))[0]  # (V, K, 3)
+    log_w = torch.log(rest.o.to(points)[0].clamp_min(1e-12))[None] - c * (local * local).sum(-1)  # (V, K)
+    return torch.softmax(log_w, dim=-1)
+
+
+def _blob_motions(rest: Blobs, posed: Blobs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-blob affine motion p -> A_k (p − x_k) + x'_k with A_k = R'_k diag(σ_k) R_kᵀ,
+    σ_k = s'_k / s_k the radius edit. Shapes: -> A (K, 3, 3), x (K, 3), x' (K, 3)"""
+    R0 = quaternion_to_matrix(rest.r[0])  # (K, 3, 3)
+    R1 = quaternion_to_matrix(posed.r[0])  # (K, 3, 3)
+    sigma = (posed.s[0] / rest.s[0]).expand(-1, 3)  # (K, 3)
+    A = R1 @ (sigma[:, :, None] * R0.transpose(-1, -2))  # (K, 3, 3)
+    return A, rest.x[0], posed.x[0]
+
+
+def _blend(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
+    """Shapes: points (V, 3), weights (V, K) -> (V, 3)"""
+    A, x0, x1 = _blob_motions(rest.to(points), posed.to(points))
+    moved = torch.einsum("kij,vkj->vki", A, points[:, None, :] - x0[None]) + x1[None]  # (V, K, 3)
+    return (weights[..., None] * moved).sum(1)
+
+
+def blob_skinning(vertices: np.ndarray, rest: Blobs, posed: Blobs, c: float = 1.0) -> np.ndarray:
+    """Move points with the blobs' motions blended by normalized rest kernel weights:
+    p' = Σ_j w̄_j (R'_j diag(σ_j) R_jᵀ (p − x_j) + x'_j).
+
+    Shapes: vertices (V, 3), rest / posed (1, K) -> (V, 3); normalized space.
+    """
+    p = torch.as_tensor(np.asarray(vertices), dtype=torch.float64)
+    rest, posed = rest.to("cpu", torch.float64), posed.to("cpu", torch.float64)
+    return _blend(p, skinning_weights(p, rest, c), rest, posed).numpy()
+
+
+def _edge_averaging(n_vertices: int, faces: np.ndarray | None) -> scipy.sparse.csr_matrix | None:
+    """Row-normalized adjacency of a triangle mesh (the mean over edge neighbours), (V, V)."""
+    if faces is None or len(faces) == 0:
+        return None
+    f = np.asarray(faces, np.int64)
+    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    adjacency = scipy.sparse.csr_matrix((np.ones(len(i)), (i, j)), shape=(n_vertices, n_vertices))
+    adjacency.data[:] = 1.0  # an edge shared by two faces counts once
+    degree = np.maximum(np.asarray(adjacency.sum(1)).ravel(), 1.0)
+    return (scipy.sparse.diags(1.0 / degree) @ adjacency).tocsr().astype(np.float32)
+
+
+class SurfaceTracker:
+    """Re-poses one mesh, frame after frame, onto a decoded surface.
+
+    The rest weights and the edge structure are computed once; each call costs one blob
+    blend, ``iterations`` occupancy evaluations with gradients at V points, and
+    ``smoothing`` sparse averaging passes.
+
+    Shapes: rest_vertices (V, 3) normalized space, faces (F, 3) or None.
+    """
+
+    def __init__(
+        self,
+        rest_vertices: np.ndarray,
+        faces: np.ndarray | None,
+        rest: Blobs,
+        c: float = 1.0,
+        iterations: int = 2,
+        max_step: float = 0.02,
+        smoothing: int = 2,
+        chunk: int = 32768,
+    ):
+        self.rest = rest.detach().to("cpu")
+        self.points = torch.as_tensor(np.asarray(rest_vertices), dtype=torch.float32)  # (V, 3)
+        self.weights = skinning_weights(self.points, self.rest, c)  # (V, K)
+        self.averaging = _edge_averaging(len(self.points), faces)
+        self.iterations, self.max_step, self.smoothing, self.chunk = iterations, max_step, smoothing, chunk
+
+    def skin(self, posed: Blobs) -> torch.Tensor:
+        """Blob skinning of the rest vertices. Shapes: -> (V, 3)"""
+        return _blend(self.points, self.weights, self.rest, posed.detach().to("cpu"))
+
+    def _smooth(self, d: torch.Tensor) -> torch.Tensor:
+        """Average a per-vertex field with its edge neighbours (half and half), a few passes."""
+        if self.averaging is None:
+            return d
+        out = d.numpy()
+        for _ in range(self.smoothing):
+            out = 0.5 * out + 0.5 * (self.averaging @ out)
+        return torch.from_numpy(np.ascontiguousarray(out, np.float32))
+
+    def _newton_step(self, field: Callable[[torch.Tensor], torch.Tensor], p: torch.Tensor) -> torch.Tensor:
+        """One clamped Newton step of every point toward the logit-0 level set. Shapes: (V, 3) -> (V, 3)"""
+        steps = []
+        for part in p.split(self.chunk):
+            q = part.detach().clone().requires_grad_(True)
+            with torch.enable_grad():
+                f = field(q)  # (Q,) logits
+                (g,) = torch.autograd.grad(f.sum(), q)
+            step = -(f.detach() / (g * g).sum(-1).clamp_min(1e-8))[:, None] * g  # (Q, 3)
+            norm = step.norm(dim=-1, keepdim=True)
+            steps.append(step * (self.max_step / norm.clamp_min(self.max_step)))
+        return torch.cat(steps)
+
+    def __call__(self, posed: Blobs, field: Callable[[torch.Tensor], torch.Tensor] | None) -> np.ndarray:
+        """The rest mesh in a pose: skinned, then (with a field) tracked onto its surface.
+
+        ``field`` maps normalized points (Q, 3) to occupancy logits (Q,), e.g. ``Rigger.field``.
+        Shapes: -> (V, 3) float64, normalized space.
+        """
+        p = self.skin(posed)
+        if field is not None and self.iterations > 0:
+            skinned = p
+            for _ in range(self.iterations):
+                p = p + self._newton_step(field, p).to(p)
+            p = skinned + self._smooth(p - skinned)
+        return p.double().numpy()

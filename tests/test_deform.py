@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from canor_core import Blobs, InputError, Rigger, bundled_models, save_checkpoint
+from canor_core.deform import SurfaceTracker, blob_skinning, skinning_weights
+from canor_core.inference import resolve_model
+from training.toy import toy_pose_mesh
+
+
+def one_blob(x=(0.0, 0.0, 0.0), s=0.2, q=(1.0, 0.0, 0.0, 0.0)) -> Blobs:
+    return Blobs(x=torch.tensor([[x]]), r=torch.tensor([[q]]), s=torch.tensor([[[s]]]),
+                 o=torch.tensor([[1.0]]), f=torch.zeros(1, 1, 4))
+
+
+def test_weights_are_normalized_and_finite_far_from_every_blob():
+    blobs = Blobs(x=torch.tensor([[[0.0, 0, 0], [0.5, 0, 0]]]), r=torch.tensor([[[1.0, 0, 0, 0]] * 2]),
+                  s=torch.full((1, 2, 1), 0.05), o=torch.tensor([[0.9, 0.4]]), f=torch.zeros(1, 2, 4))
+    w = skinning_weights(torch.tensor([[0.01, 0, 0], [40.0, 0, 0], [-40.0, 0, 0]]), blobs)
+    assert torch.isfinite(w).all() and torch.allclose(w.sum(-1), torch.ones(3))
+    assert w[1, 1] > 0.99 and w[2, 0] > 0.99 and w[0, 0] > 0.99  # far points follow the blob that reaches them
+
+
+def test_radius_edit_scales_about_the_blob_center():
+    rest = one_blob(x=(0.1, 0.0, 0.0))
+    grown = Blobs(x=rest.x, r=rest.r, s=rest.s * 2, o=rest.o, f=rest.f)
+    out = blob_skinning(np.array([[0.2, 0.0, 0.0], [0.1, 0.05, 0.0]]), rest, grown)
+    assert np.allclose(out, [[0.3, 0.0, 0.0], [0.1, 0.1, 0.0]], atol=1e-9)
+
+
+def test_tracking_pulls_skinned_vertices_onto_the_level_set():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.25)
+    track = SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), iterations=4, max_step=0.02)
+
+    def field(p):  # a sphere of radius 0.3 as logits, positive inside
+        return 20.0 * (0.3 - p.norm(dim=-1))
+
+    radii = np.linalg.norm(track(one_blob(), field), axis=1)
+    assert abs(radii.mean() - 0.3) < 0.005 and radii.std() < 0.003
+    # Without a field it is plain skinning; with max_step the pull per iteration is bounded.
+    assert np.allclose(np.linalg.norm(track(one_blob(), None), axis=1), 0.25, atol=1e-5)
+    short = SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), iterations=1, max_step=0.02)
+    assert np.linalg.norm(short(one_blob(), field), axis=1).max() < 0.25 + 0.02 + 1e-5
+
+
+@pytest.fixture(scope="module")
+def rigger(fitted, tmp_path_factory):
+    model, _ = fitted
+    return Rigger.load(save_checkpoint(tmp_path_factory.mktemp("ckpt") / "toy.safetensors", model, {}))
+
+
+def test_tracker_lands_the_users_mesh_closer_to_the_decoded_surface(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh)
+    pose = rigger.pose_of(toy_pose_mesh((1.5, 0.12)), rig)
+    tracked = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces)(pose)
+    skinned = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces, iterations=0)(pose)
+    assert tracked.shape == toy_mesh.vertices.shape and np.isfinite(tracked).all()
+
+    def distance_in_logits(v):  # |logit| of the decoded occupancy: 0 on the surface
+        p = np.clip(rigger.occupancy(rig, v, pose), 1e-6, 1 - 1e-6)
+        return np.abs(np.log(p) - np.log1p(-p))
+
+    assert np.median(distance_in_logits(tracked)) < 0.5 * np.median(distance_in_logits(skinned))
+    # At the rest pose with no pull, the mesh is given back unchanged.
+    rest = rigger.tracker(rig, toy_mesh.vertices, iterations=0)(None)
+    assert np.abs(rest - toy_mesh.vertices).max() < 1e-5
+
+
+def test_tracker_rejects_faces_that_index_missing_vertices(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh)
+    with pytest.raises(InputError, match="do not exist"):
+        rigger.tracker(rig, toy_mesh.vertices[:10], toy_mesh.faces)
+
+
+def test_models_resolve_by_name_or_path(tmp_path):
+    for name, path in bundled_models().items():
+        assert resolve_model(name) == path
+    assert resolve_model(tmp_path / "mine.safetensors") == tmp_path / "mine.safetensors"
+    with pytest.raises(InputError, match="no bundled model named 'unicorn'"):
+        resolve_model("unicorn")
