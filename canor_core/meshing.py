@@ -64,18 +64,26 @@ def dense_lattice(field: Field, res: int, bound: float, chunk: int = 65536) -> L
     return LatticeResult(values.numpy(), bound, pts.shape[0])
 
 
+def _default_coarse(res: int) -> int:
+    r = res
+    while r % 2 == 0 and r // 2 >= 8 and r > res // 4:
+        r //= 2
+    return r
+
+
 def coarse_to_fine_lattice(field: Field, res: int, bound: float, coarse_res: int | None = None,
                            chunk: int = 65536, lipschitz: float | None = None) -> LatticeResult:
     """The same lattice as ``dense_lattice``, refining only cells near the surface.
 
-    ``coarse_res`` (default res / 4, at least 8) must divide ``res`` by a power of two.
+    ``coarse_res`` must divide ``res`` by a power of two; the default halves ``res`` while
+    it stays even, at least 8 and above res / 4 (128 -> 32, 48 -> 12, 33 -> 33: dense).
     ``lipschitz``: a bound on the field's slope (1 for a signed distance). When given, a cell
     is also refined when a corner is closer to the level than the slope allows the surface to
     be, so no thin part is missed between coarse samples; without it (a network's logits),
     only cells whose corners disagree are refined.
     """
     _check_resolution(res)
-    r = coarse_res or max(8, res // 4)
+    r = coarse_res or _default_coarse(res)
     if r > res or res % r or (res // r) & (res // r - 1):
         raise InputError(f"coarse resolution {r} must divide resolution {res} by a power of two")
     dense = dense_lattice(field, r, bound, chunk)

@@ -76,3 +76,11 @@ def test_lipschitz_bound_finds_parts_thinner_than_a_coarse_cell():
     assert (dense.values > 0).any() and not (plain.values > 0).any()  # sign-only refinement misses it
     assert np.array_equal(bounded.values > 0, dense.values > 0)
     assert bounded.n_queries < dense.n_queries
+
+
+def test_default_coarse_resolution_suits_any_resolution():
+    from canor_core.meshing import _default_coarse
+
+    assert [_default_coarse(r) for r in (128, 64, 48, 24, 33, 16, 8)] == [32, 16, 12, 12, 33, 8, 8]
+    a = coarse_to_fine_lattice(sphere_logits(), 48, 1.0)
+    assert a.values.shape == (49, 49, 49)

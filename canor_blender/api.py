@@ -1,0 +1,433 @@
+"""The add-on's Python API: everything an operator does, callable from scripts (``import bpy``).
+
+Operators read their settings and call these; the CLI command calls them too, so the UI, a
+script and ``blender -c canor_repose`` give the same result. Errors meant for the user are
+``RigError`` with a one-line message.
+
+A rig is a root empty placed like the mesh object, with one child empty per blob. An
+empty's transform relative to the root is the blob's pose in the mesh's object space; its
+scale is the blob's radii relative to their geometric mean (the ellipsoid shown), so
+scaling an empty resizes that part.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import json
+import os
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import bpy
+import numpy as np
+from mathutils import Matrix, Quaternion, Vector
+
+from . import cache, models
+
+POSES_FORMAT = "canor-poses"
+POSES_VERSION = 1
+CACHE_MODIFIER = "CANOR Mesh Cache"
+FOLLOW_CONSTRAINT = "CANOR follow rig"
+
+
+class RigError(Exception):
+    """A problem the user can fix, with a one-line message."""
+
+
+# ---------------------------------------------------------------- reading Blender data
+
+
+def mesh_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
+    """The object's own mesh (no modifiers), object space. -> vertices (V, 3), triangles (F, 3)"""
+    if obj is None or obj.type != "MESH":
+        raise RigError("select a mesh object to rig")
+    me = obj.data
+    if len(me.vertices) == 0 or len(me.polygons) == 0:
+        raise RigError(f"mesh '{obj.name}' has no faces to rig")
+    verts = np.empty(len(me.vertices) * 3, np.float32)
+    me.vertices.foreach_get("co", verts)
+    me.calc_loop_triangles()
+    tris = np.empty(len(me.loop_triangles) * 3, np.int32)
+    me.loop_triangles.foreach_get("vertices", tris)
+    return verts.reshape(-1, 3).astype(np.float64), tris.reshape(-1, 3)
+
+
+def rig_of(obj: bpy.types.Object | None) -> bpy.types.Object | None:
+    """The root of the rig an object belongs to (the root, a blob, the mesh or its remesh)."""
+    if obj is None:
+        return None
+    props = obj.canor
+    if props.role == "ROOT":
+        return obj
+    if props.role in {"BLOB", "REMESH", "PREVIEW"}:
+        return obj.parent if obj.parent is not None and obj.parent.canor.role == "ROOT" else None
+    for o in bpy.data.objects:
+        if o.canor.role == "ROOT" and o.canor.source == obj:
+            return o
+    return None
+
+
+def blobs_of(root: bpy.types.Object) -> list[bpy.types.Object]:
+    """The rig's blob empties in blob order; RigError if the rig is incomplete."""
+    found = {o.canor.blob_index: o for o in root.children if o.canor.role == "BLOB"}
+    n = len(_rig_dict(root)["blobs"]["x"][0])
+    missing = [k for k in range(n) if k not in found]
+    if missing:
+        raise RigError(f"rig '{root.name}' is incomplete: blob empty {missing[0]} of {n} was deleted; "
+                       "undo, or remove the rig and rig the mesh again")
+    if root.canor.source is None:
+        raise RigError(f"rig '{root.name}' has lost its mesh object; remove the rig")
+    return [found[k] for k in range(n)]
+
+
+def _rig_dict(root: bpy.types.Object) -> dict:
+    """The rig document stored on the root; RigError if it was lost or damaged."""
+    try:
+        doc = json.loads(root.canor.rig_json)
+        doc["blobs"]["x"][0]
+        return doc
+    except (ValueError, KeyError, TypeError, IndexError):
+        raise RigError(f"rig '{root.name}' has lost its data; remove it and rig the mesh again") from None
+
+
+def load_rig(root: bpy.types.Object):
+    """-> (rigger, canor_core.Rig) of a rig root."""
+    from canor_core import CanorError, Rig
+
+    doc = _rig_dict(root)
+    try:
+        rigger = models.get_rigger(_model_path(root.canor.model))
+        rig = Rig.from_dict(doc)
+    except CanorError as exc:
+        raise RigError(str(exc)) from None
+    if rig.model_id != rigger.model_id:
+        raise RigError(f"rig '{root.name}' was made by another model than '{root.canor.model}' "
+                       "(the checkpoint changed); remove the rig and rig the mesh again")
+    return rigger, rig
+
+
+def read_pose(root: bpy.types.Object, blobs: list[bpy.types.Object] | None = None, update: bool = True):
+    """The blobs' current transforms relative to the root, as a ``canor_core.Pose``
+    (object space of the mesh), with drivers and constraints applied. Call
+    ``scene.frame_set`` first for another frame."""
+    from canor_core import Pose
+
+    blobs = blobs_of(root) if blobs is None else blobs
+    if update:
+        bpy.context.view_layer.update()  # matrix_world of edited objects is stale until then
+    to_root = root.matrix_world.inverted_safe()
+    loc, rot, scale = [], [], []
+    for b in blobs:
+        t, q, s = (to_root @ b.matrix_world).decompose()
+        loc.append(tuple(t))
+        rot.append(tuple(q))  # (w, x, y, z)
+        scale.append(tuple(si / max(r, 1e-12) for si, r in zip(s, b.canor.rest_scale, strict=True)))
+    return Pose(np.array(loc), np.array(rot), np.array(scale))
+
+
+# ---------------------------------------------------------------- rigging
+
+
+def _model_path(ref: str) -> str:
+    return bpy.path.abspath(ref) if ref.startswith("//") else ref
+
+
+def _blob_color(k: int) -> tuple[float, float, float, float]:
+    r, g, b = colorsys.hsv_to_rgb((k * 0.618034) % 1.0, 0.75, 0.95)  # golden-angle hues
+    return (r, g, b, 1.0)
+
+
+def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
+               collection: bpy.types.Collection | None = None) -> bpy.types.Object:
+    """Rig a mesh object: encode it and build the root and blob empties. The mesh's data is
+    not touched; the object gets a Child Of constraint so it follows the root. -> the root"""
+    from canor_core import CanorError
+
+    verts, tris = mesh_arrays(obj)
+    if rig_of(obj) is not None:
+        raise RigError(f"'{obj.name}' already has a CANOR rig; remove it first")
+    try:
+        rigger = models.get_rigger(_model_path(model))
+        rig = rigger.rig((verts, tris), seed=seed)
+    except CanorError as exc:
+        raise RigError(str(exc)) from None
+    collection = collection or (obj.users_collection[0] if obj.users_collection else bpy.context.scene.collection)
+
+    root = bpy.data.objects.new(f"{obj.name} CANOR rig", None)
+    root.empty_display_type = "PLAIN_AXES"
+    root.empty_display_size = 0.25 * rig.normalization.extent
+    collection.objects.link(root)
+    root.matrix_world = obj.matrix_world.copy()
+    p = root.canor
+    p.role, p.rig_id, p.source, p.model = "ROOT", uuid.uuid4().hex[:10], obj, model
+    p.rig_json = json.dumps(rig.to_dict())
+
+    rest = rig.rest_pose()
+    radii = rig.radii()
+    for k in range(rig.n_blobs):
+        blob = bpy.data.objects.new(f"{obj.name} blob {k:02d}", None)
+        blob.empty_display_type = "SPHERE"
+        size = float(np.exp(np.log(radii[k]).mean()))  # geometric mean radius
+        blob.empty_display_size = size
+        blob.color = _blob_color(k)
+        blob.rotation_mode = "QUATERNION"
+        collection.objects.link(blob)
+        blob.parent = root  # parent inverse stays identity: local = relative to the root
+        b = blob.canor
+        b.role, b.rig_id, b.blob_index = "BLOB", p.rig_id, k
+        b.rest_location = rest.location[k]
+        b.rest_rotation = rest.rotation[k]
+        b.rest_scale = radii[k] / size
+    reset_pose(root)
+
+    follow = obj.constraints.new("CHILD_OF")
+    follow.name = FOLLOW_CONSTRAINT
+    follow.target = root
+    follow.inverse_matrix = root.matrix_world.inverted_safe()
+    return root
+
+
+def reset_pose(root: bpy.types.Object) -> None:
+    """Every blob empty back to its encoded rest transform (keyframes are left alone)."""
+    for b in blobs_of(root):
+        c = b.canor
+        b.matrix_basis = Matrix.LocRotScale(Vector(c.rest_location), Quaternion(c.rest_rotation),
+                                            Vector(c.rest_scale))
+
+
+def set_pose(root: bpy.types.Object, pose, frame: int | None = None) -> None:
+    """Put a ``canor_core.Pose`` on the empties; with a frame, also keyframe them there."""
+    blobs = blobs_of(root)
+    if pose.n_blobs != len(blobs):
+        raise RigError(f"the pose has {pose.n_blobs} blobs, rig '{root.name}' has {len(blobs)}")
+    for k, b in enumerate(blobs):
+        scale = Vector(s * r for s, r in zip(pose.scale[k], b.canor.rest_scale, strict=True))
+        b.matrix_basis = Matrix.LocRotScale(Vector(pose.location[k]), Quaternion(pose.rotation[k]), scale)
+        if frame is not None:
+            for path in ("location", "rotation_quaternion", "scale"):
+                b.keyframe_insert(path, frame=frame)
+
+
+def remove_rig(root: bpy.types.Object) -> None:
+    """Delete the rig, its cache modifier, constraint and remesh object; the mesh object is
+    left exactly as before rigging. Cache files on disk are kept (they may be in use)."""
+    source = root.canor.source
+    if source is not None:
+        for mod in [m for m in source.modifiers if m.name == CACHE_MODIFIER]:
+            source.modifiers.remove(mod)
+        for con in [c for c in source.constraints if c.name == FOLLOW_CONSTRAINT]:
+            source.constraints.remove(con)
+    for child in list(root.children):
+        data = child.data
+        bpy.data.objects.remove(child)
+        if isinstance(data, bpy.types.Mesh) and data.users == 0:
+            bpy.data.meshes.remove(data)
+    bpy.data.objects.remove(root)
+
+
+# ---------------------------------------------------------------- poses files
+
+
+def frame_poses(scene: bpy.types.Scene, root: bpy.types.Object, frames: range) -> Iterator[tuple[int, object]]:
+    """(frame, Pose) for each frame, the scene set to that frame; restores the current frame."""
+    blobs = blobs_of(root)
+    current = scene.frame_current
+    try:
+        for f in frames:
+            scene.frame_set(f)
+            yield f, read_pose(root, blobs, update=False)
+    finally:
+        scene.frame_set(current)
+
+
+def export_poses(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os.PathLike,
+                 frames: range | None = None) -> Path:
+    """Write the rig's poses per frame as JSON (the CLI's --poses format)."""
+    frames = frames or range(scene.frame_start, scene.frame_end + 1)
+    doc = {"format": POSES_FORMAT, "version": POSES_VERSION, "model": root.canor.model,
+           "model_id": _rig_dict(root)["model_id"], "n_blobs": len(blobs_of(root)),
+           "frames": [{"frame": f, "pose": pose.to_dict()} for f, pose in frame_poses(scene, root, frames)]}
+    with cache.atomic_path(path) as tmp:
+        Path(tmp).write_text(json.dumps(doc, indent=1))
+    return Path(path)
+
+
+def read_poses(path: str | os.PathLike) -> list[tuple[int, object]]:
+    """Parse a poses file -> [(frame, Pose)]; RigError naming the problem."""
+    from canor_core import InputError, Pose
+
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise RigError(f"poses file not found: {path}") from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RigError(f"poses file {path} is not JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != POSES_FORMAT:
+        raise RigError(f"{path} is not a CANOR poses file (no \"format\": \"{POSES_FORMAT}\")")
+    if doc.get("version", 0) > POSES_VERSION:
+        raise RigError(f"{path} has poses format {doc['version']}, newer than this add-on")
+    try:
+        out = [(int(item["frame"]), Pose.from_dict(item["pose"])) for item in doc["frames"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RigError(f"{path}: malformed frame entry ({exc})") from None
+    except InputError as exc:
+        raise RigError(f"{path}: {exc}") from None
+    if not out:
+        raise RigError(f"{path} has no frames")
+    return out
+
+
+# ---------------------------------------------------------------- baking
+
+
+def cache_folder(root: bpy.types.Object) -> Path:
+    if root.canor.cache_dir:
+        return Path(bpy.path.abspath(root.canor.cache_dir))
+    if not bpy.data.filepath:
+        raise RigError("save the .blend file first (caches go next to it), or choose a cache folder")
+    return Path(bpy.path.abspath("//"))
+
+
+def _cache_file(root: bpy.types.Object, kind: str) -> Path:
+    stem = Path(bpy.data.filepath).stem if bpy.data.filepath else "untitled"
+    return cache.cache_path(cache_folder(root), stem, root.canor.source.name, root.canor.rig_id, kind)
+
+
+def _blend_path(path: Path) -> str:
+    """Relative to the .blend when it is saved (a moved project keeps working)."""
+    if bpy.data.filepath:
+        try:
+            return bpy.path.relpath(str(path))
+        except ValueError:  # another drive on Windows
+            pass
+    return str(path)
+
+
+def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int, frame_end: int,
+               mode: str = "KEEP", resolution: int = 128) -> Iterator[int]:
+    """The bake as a generator: yields after each decoded frame (the count so far), then
+    writes the cache atomically and wires it up. Closing it early writes nothing (cancel)."""
+    if frame_end < frame_start:
+        raise RigError(f"frame range {frame_start}..{frame_end} is empty")
+    if mode not in {"KEEP", "REMESH"}:
+        raise RigError(f"unknown bake mode {mode!r} (KEEP or REMESH)")
+    blobs = blobs_of(root)
+    rigger, rig = load_rig(root)
+    path = _cache_file(root, "pc2" if mode == "KEEP" else "abc")
+    source = root.canor.source
+    frames = range(frame_start, frame_end + 1)
+    results = []
+    if mode == "KEEP":
+        verts, tris = mesh_arrays(source)
+        move = rigger.tracker(rig, verts, tris)
+    current = scene.frame_current
+    try:
+        for i, f in enumerate(frames):
+            scene.frame_set(f)
+            pose = read_pose(root, blobs, update=False)
+            results.append(move(pose) if mode == "KEEP" else rigger.repose(rig, pose, resolution=resolution))
+            yield i + 1
+    finally:
+        scene.frame_set(current)
+    if mode == "KEEP":
+        cache.write_pc2(path, np.stack(results).astype(np.float32), start=frame_start)
+        _attach_mesh_cache(source, path, frame_start)
+    else:
+        if all(len(m.faces) == 0 for m in results):
+            raise RigError(f"the model decoded no surface in frames {frame_start}-{frame_end}; nothing to bake")
+        _write_alembic(scene, path, frames, results)
+        _attach_remesh(root, path)
+
+
+def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None = None,
+         frame_end: int | None = None, mode: str = "KEEP", resolution: int = 128,
+         progress: Callable[[int], None] | None = None) -> Path:
+    """Bake synchronously (headless and scripts); prints progress. -> the cache file."""
+    frame_start = scene.frame_start if frame_start is None else frame_start
+    frame_end = scene.frame_end if frame_end is None else frame_end
+    progress = progress or cache.Progress(f"baking '{root.name}' ({mode.lower()})", frame_end - frame_start + 1)
+    for done in bake_steps(scene, root, frame_start, frame_end, mode, resolution):
+        progress(done)
+    return _cache_file(root, "pc2" if mode == "KEEP" else "abc")
+
+
+def _attach_mesh_cache(obj: bpy.types.Object, path: Path, frame_start: int) -> None:
+    mod = obj.modifiers.get(CACHE_MODIFIER) or obj.modifiers.new(CACHE_MODIFIER, "MESH_CACHE")
+    mod.cache_format = "PC2"
+    mod.filepath = _blend_path(path)
+    mod.play_mode = "SCENE"
+    mod.time_mode = "FRAME"
+    mod.frame_start = frame_start  # the PC2's first frame plays at this scene frame
+    mod.deform_mode = "OVERWRITE"
+    index = obj.modifiers.find(CACHE_MODIFIER)
+    if index > 0:
+        obj.modifiers.move(index, 0)  # first: the user's modifiers apply to the re-posed mesh
+
+
+def _write_alembic(scene: bpy.types.Scene, path: Path, frames: range, meshes: list) -> None:
+    """Per-frame meshes of changing topology -> one Alembic file, through Blender's exporter:
+    a temporary object whose mesh is rebuilt in a frame_change_pre handler."""
+    me = bpy.data.meshes.new("canor_remesh")
+    tmp_obj = bpy.data.objects.new("canor_remesh", me)
+    scene.collection.objects.link(tmp_obj)
+    tmp_obj.modifiers.new("animated", "SMOOTH").factor = 0.0  # else exported as static
+    by_frame = dict(zip(frames, meshes, strict=True))
+
+    def rebuild(scene, depsgraph=None):
+        m = by_frame.get(scene.frame_current)
+        if m is not None:
+            me.clear_geometry()
+            me.from_pydata(np.asarray(m.vertices).tolist(), [], np.asarray(m.faces).tolist())
+            me.update()
+
+    selected = [o for o in scene.objects if o.select_get()]
+    active = bpy.context.view_layer.objects.active
+    current = scene.frame_current
+    bpy.app.handlers.frame_change_pre.append(rebuild)
+    try:
+        for o in selected:
+            o.select_set(False)
+        tmp_obj.select_set(True)
+        with cache.atomic_path(path) as tmp:
+            result = bpy.ops.wm.alembic_export(filepath=tmp, start=frames.start, end=frames.stop - 1,
+                                               selected=True, as_background_job=False, evaluation_mode="RENDER")
+            if "FINISHED" not in result or os.path.getsize(tmp) == 0:
+                raise RigError(f"Blender's Alembic exporter failed for {path}")
+    finally:
+        bpy.app.handlers.frame_change_pre.remove(rebuild)
+        bpy.data.objects.remove(tmp_obj)
+        bpy.data.meshes.remove(me)
+        for o in selected:
+            o.select_set(True)
+        bpy.context.view_layer.objects.active = active
+        scene.frame_set(current)
+
+
+def _attach_remesh(root: bpy.types.Object, path: Path) -> bpy.types.Object:
+    """The rig's remesh object playing the Alembic file (created on the first bake)."""
+    existing = next((c for c in root.children if c.canor.role == "REMESH"), None)
+    if existing is not None:
+        mod = next(m for m in existing.modifiers if m.type == "MESH_SEQUENCE_CACHE")
+        mod.cache_file.filepath = _blend_path(path)
+        return existing
+    before = set(bpy.data.objects)
+    bpy.ops.wm.alembic_import(filepath=str(path), as_background_job=False)
+    new = [o for o in bpy.data.objects if o not in before]
+    if len(new) != 1:
+        raise RigError(f"importing {path} made {len(new)} objects, expected 1")
+    obj = new[0]
+    mod = next((m for m in obj.modifiers if m.type == "MESH_SEQUENCE_CACHE"), None)
+    if mod is None:
+        raise RigError(f"{path} imported as a static mesh: Blender's Alembic exporter dropped the animation")
+    obj.name = f"{root.canor.source.name} CANOR remesh"
+    obj.data.name = obj.name
+    mod.cache_file.filepath = _blend_path(path)
+    for coll in list(obj.users_collection):
+        coll.objects.unlink(obj)
+    (root.users_collection[0] if root.users_collection else bpy.context.scene.collection).objects.link(obj)
+    obj.parent = root
+    obj.matrix_basis = Matrix.Identity(4)
+    obj.canor.role, obj.canor.rig_id = "REMESH", root.canor.rig_id
+    return obj
+

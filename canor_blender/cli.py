@@ -1,0 +1,131 @@
+"""Batch re-posing: ``blender -b -c canor_repose ...`` or ``canor_blender.cli.main([...])``.
+
+Takes a mesh file (anything trimesh reads) or a .blend, a model, and a poses file (the JSON
+the add-on's "Export poses" writes); rigs the mesh, keyframes the blob empties from the
+poses, bakes, and writes a .blend with the animation and its cache, and optionally one mesh
+file per frame. Exit code 0 on success; 1 with a one-line reason on bad input.
+
+Note: it replaces the open Blender file (it opens the input or starts from an empty scene).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from . import api
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # a one-line reason instead of exiting the Blender process
+        raise api.RigError(message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="blender -b -c canor_repose", description=__doc__.split("\n\n")[0])
+    p.add_argument("--mesh", required=True, help="mesh file (.obj .ply .stl .glb .off ...) or .blend")
+    p.add_argument("--object", help="in a .blend: the mesh object to rig (default: its only mesh)")
+    p.add_argument("--model", required=True, help="bundled model name (e.g. quadruped) or checkpoint path")
+    p.add_argument("--poses", required=True, help="poses JSON (the add-on's Export poses format)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--mode", choices=("keep", "remesh"), default="keep", help="keep my mesh (PC2) or neural remesh")
+    p.add_argument("--resolution", type=int, default=128, help="marching-cubes resolution (remesh)")
+    p.add_argument("--meshes", choices=("none", "obj", "ply", "glb"), default="none",
+                   help="also write one mesh file per frame in this format")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output .blend")
+    return p
+
+
+def _load_mesh_object(path: Path, name: str | None) -> bpy.types.Object:
+    if not path.exists():
+        raise api.RigError(f"mesh file not found: {path}")
+    if path.suffix.lower() == ".blend":
+        bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+        meshes = [o for o in bpy.context.scene.objects if o.type == "MESH" and o.canor.role == "NONE"]
+        if name is not None:
+            obj = bpy.context.scene.objects.get(name)
+            if obj is None or obj.type != "MESH":
+                raise api.RigError(f"{path} has no mesh object named {name!r}")
+            return obj
+        if len(meshes) != 1:
+            raise api.RigError(f"{path} has {len(meshes)} mesh objects; name one with --object")
+        return meshes[0]
+    import trimesh
+
+    try:
+        mesh = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many kinds for unreadable files
+        raise api.RigError(f"cannot read {path} as a mesh ({exc})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise api.RigError(f"{path} holds no triangle mesh")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    me = bpy.data.meshes.new(path.stem)
+    me.from_pydata(np.asarray(mesh.vertices).tolist(), [], np.asarray(mesh.faces).tolist())
+    me.update()
+    obj = bpy.data.objects.new(path.stem, me)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def _write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str) -> None:
+    import trimesh
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for f in frames:
+        scene.frame_set(f)
+        ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        me = ev.to_mesh()
+        try:
+            me.calc_loop_triangles()
+            v = np.empty(len(me.vertices) * 3, np.float32)
+            me.vertices.foreach_get("co", v)
+            t = np.empty(len(me.loop_triangles) * 3, np.int32)
+            me.loop_triangles.foreach_get("vertices", t)
+        finally:
+            ev.to_mesh_clear()
+        out = trimesh.Trimesh(v.reshape(-1, 3), t.reshape(-1, 3), process=False)
+        out.export(str(folder / f"{obj.name.replace(' ', '_')}_{f:04d}.{fmt}"))
+
+
+def repose(argv: list[str]) -> Path:
+    """Run a batch job (raises ``api.RigError`` on bad input). -> the written .blend"""
+    args = _parser().parse_args(argv)
+    mesh_path, out = Path(args.mesh), Path(args.out)
+    poses = api.read_poses(args.poses)
+    blend = out / f"{mesh_path.stem}_canor.blend"
+    if blend.exists() and not args.overwrite:
+        raise api.RigError(f"{blend} exists; pass --overwrite to replace it")
+    obj = _load_mesh_object(mesh_path, args.object)
+    scene = bpy.context.scene
+    root = api.rig_object(obj, args.model, seed=args.seed)
+    frames = sorted(f for f, _ in poses)
+    for frame, pose in poses:
+        api.set_pose(root, pose, frame)
+    scene.frame_start, scene.frame_end = frames[0], frames[-1]
+    out.mkdir(parents=True, exist_ok=True)
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))  # caches go next to it, referenced relatively
+    mode = "KEEP" if args.mode == "keep" else "REMESH"
+    cache = api.bake(scene, root, frames[0], frames[-1], mode, args.resolution)
+    bpy.ops.wm.save_mainfile()
+    if args.meshes != "none":
+        shown = obj if mode == "KEEP" else next(c for c in root.children if c.canor.role == "REMESH")
+        _write_frame_meshes(scene, shown, frames, out / "frames", args.meshes)
+    print(f"[canor] wrote {blend} and {cache}")
+    return blend
+
+
+def main(argv: list[str]) -> int:
+    """The ``canor_repose`` command's callback: 0 on success, 1 with a one-line reason."""
+    from canor_core import CanorError
+
+    try:
+        repose(list(argv))
+    except (api.RigError, CanorError) as exc:
+        print(f"canor_repose: error: {exc}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,218 @@
+"""Operators: read settings, call ``api``, report. Every one works headless (``execute``);
+Bake also runs modal with progress and Esc to cancel when invoked from the UI.
+
+(No ``from __future__ import annotations``: Blender reads operator property annotations.)"""
+
+import traceback
+
+import bpy
+from bpy.props import EnumProperty, IntProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from . import api, preview
+
+
+def _fail(op, exc: Exception) -> set[str]:
+    """Report a failure in one line; unexpected errors also print their traceback to the
+    console for bug reports. Nothing is left half-done by the callers."""
+    if isinstance(exc, api.RigError):
+        op.report({"ERROR"}, str(exc))
+    else:
+        from canor_core import CanorError
+
+        if not isinstance(exc, CanorError):
+            traceback.print_exc()
+        op.report({"ERROR"}, f"CANOR: {exc}")
+    return {"CANCELLED"}
+
+
+def _active_rig(context) -> bpy.types.Object:
+    root = api.rig_of(context.active_object)
+    if root is None:
+        raise api.RigError("select a CANOR rig (its root, a blob or the rigged mesh)")
+    return root
+
+
+class CANOR_OT_rig(bpy.types.Operator):
+    """Encode the selected mesh into blobs and build a rig of empties"""
+
+    bl_idname = "canor.rig"
+    bl_label = "Rig"
+    bl_options = {"REGISTER", "UNDO"}
+
+    model: StringProperty(name="Model", description="bundled model name or checkpoint path (default: the panel's)")
+    seed: IntProperty(name="Seed", default=0, min=0, description="surface sampling seed (same seed, same rig)")
+
+    def execute(self, context):
+        try:
+            settings = context.scene.canor
+            model = self.model or (settings.checkpoint if settings.model == "FILE" else settings.model)
+            if not model:
+                raise api.RigError("choose a model: no bundled model is installed, pick a checkpoint file")
+            root = api.rig_object(context.active_object, model, seed=self.seed)
+        except Exception as exc:  # noqa: BLE001 - reported to the user, nothing was created
+            return _fail(self, exc)
+        self.report({"INFO"}, f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs")
+        return {"FINISHED"}
+
+
+class CANOR_OT_reset_pose(bpy.types.Operator):
+    """Return every blob empty to its encoded rest transform"""
+
+    bl_idname = "canor.reset_pose"
+    bl_label = "Reset pose"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        try:
+            api.reset_pose(_active_rig(context))
+        except Exception as exc:  # noqa: BLE001
+            return _fail(self, exc)
+        return {"FINISHED"}
+
+
+class CANOR_OT_remove_rig(bpy.types.Operator):
+    """Delete the rig, its modifiers and remesh; the mesh is left as it was before rigging"""
+
+    bl_idname = "canor.remove_rig"
+    bl_label = "Remove rig"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        try:
+            root = _active_rig(context)
+            preview.clear(root)
+            api.remove_rig(root)
+        except Exception as exc:  # noqa: BLE001
+            return _fail(self, exc)
+        return {"FINISHED"}
+
+
+class CANOR_OT_bake(bpy.types.Operator):
+    """Decode every frame of a range into a mesh-cache animation"""
+
+    bl_idname = "canor.bake"
+    bl_label = "Bake"
+    bl_options = {"REGISTER"}
+
+    frame_start: IntProperty(name="Start", default=-1, description="first frame (-1: the scene's)")
+    frame_end: IntProperty(name="End", default=-1, description="last frame (-1: the scene's)")
+    mode: EnumProperty(name="Mode", items=[("SCENE", "Panel setting", ""), ("KEEP", "Keep my mesh", ""),
+                                           ("REMESH", "Neural remesh", "")], default="SCENE")
+
+    def _settings(self, context):
+        scene = context.scene
+        start = scene.frame_start if self.frame_start < 0 else self.frame_start
+        end = scene.frame_end if self.frame_end < 0 else self.frame_end
+        mode = scene.canor.bake_mode if self.mode == "SCENE" else self.mode
+        return _active_rig(context), start, end, mode, scene.canor.resolution
+
+    def execute(self, context):
+        try:
+            root, start, end, mode, res = self._settings(context)
+            path = api.bake(context.scene, root, start, end, mode, res)
+        except Exception as exc:  # noqa: BLE001 - the cache is written only when all frames succeeded
+            return _fail(self, exc)
+        self.report({"INFO"}, f"CANOR: baked frames {start}-{end} to {path}")
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        try:
+            root, start, end, mode, res = self._settings(context)
+            self._steps = api.bake_steps(context.scene, root, start, end, mode, res)
+        except Exception as exc:  # noqa: BLE001
+            return _fail(self, exc)
+        self._total, self._range = end - start + 1, (start, end)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.01, window=context.window)
+        wm.progress_begin(0, self._total)
+        context.scene.canor.busy = True
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _finish(self, context) -> None:
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        context.scene.canor.busy = False
+        context.scene.canor.progress = 0
+        context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._steps.close()  # the generator stops before writing: no cache is touched
+            self._finish(context)
+            self.report({"WARNING"}, "CANOR: bake cancelled, no cache written")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"RUNNING_MODAL"}
+        try:
+            done = next(self._steps)
+        except StopIteration:
+            self._finish(context)
+            self.report({"INFO"}, f"CANOR: baked frames {self._range[0]}-{self._range[1]}")
+            return {"FINISHED"}
+        except Exception as exc:  # noqa: BLE001
+            self._finish(context)
+            return _fail(self, exc)
+        context.window_manager.progress_update(done)
+        context.scene.canor.progress = int(100 * done / self._total)
+        context.workspace.status_text_set(f"CANOR bake: frame {done}/{self._total} (Esc to cancel)")
+        return {"RUNNING_MODAL"}
+
+
+class CANOR_OT_export_poses(bpy.types.Operator, ExportHelper):
+    """Write the rig's blob transforms per frame as JSON (the canor_repose --poses format)"""
+
+    bl_idname = "canor.export_poses"
+    bl_label = "Export poses"
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    def execute(self, context):
+        try:
+            path = api.export_poses(context.scene, _active_rig(context), self.filepath)
+        except Exception as exc:  # noqa: BLE001
+            return _fail(self, exc)
+        self.report({"INFO"}, f"CANOR: poses written to {path}")
+        return {"FINISHED"}
+
+
+class CANOR_OT_import_poses(bpy.types.Operator, ImportHelper):
+    """Keyframe the rig's blob empties from a poses JSON file"""
+
+    bl_idname = "canor.import_poses"
+    bl_label = "Import poses"
+    bl_options = {"REGISTER", "UNDO"}
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    def execute(self, context):
+        try:
+            root = _active_rig(context)
+            poses = api.read_poses(self.filepath)
+            for frame, pose in poses:
+                api.set_pose(root, pose, frame)
+        except Exception as exc:  # noqa: BLE001
+            return _fail(self, exc)
+        self.report({"INFO"}, f"CANOR: keyframed {len(poses)} frames")
+        return {"FINISHED"}
+
+
+class CANOR_OT_update_preview(bpy.types.Operator):
+    """Decode the current pose into the low-resolution preview mesh now"""
+
+    bl_idname = "canor.update_preview"
+    bl_label = "Update preview"
+
+    def execute(self, context):
+        try:
+            preview.update(context.scene, _active_rig(context))
+        except Exception as exc:  # noqa: BLE001
+            return _fail(self, exc)
+        return {"FINISHED"}
+
+
+CLASSES = (CANOR_OT_rig, CANOR_OT_reset_pose, CANOR_OT_remove_rig, CANOR_OT_bake, CANOR_OT_export_poses,
+           CANOR_OT_import_poses, CANOR_OT_update_preview)

@@ -1,0 +1,67 @@
+"""What the add-on stores in the .blend: one property group on objects, one on scenes.
+
+(No ``from __future__ import annotations`` here: Blender reads the property annotations
+as objects when registering.)"""
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, IntProperty, PointerProperty, StringProperty
+
+from . import models
+
+ROLES = [("NONE", "None", ""), ("ROOT", "Rig root", "the root empty of a CANOR rig"),
+         ("BLOB", "Blob", "one blob of a CANOR rig"), ("REMESH", "Neural remesh", "a rig's decoded mesh"),
+         ("PREVIEW", "Preview", "a rig's live preview mesh")]
+
+
+class CanorObject(bpy.types.PropertyGroup):
+    """Per object. A rig root holds the rig (JSON: blobs, samples, normalization) and the
+    model it came from, so a saved .blend bakes again with nothing else."""
+
+    role: EnumProperty(items=ROLES, default="NONE")
+    rig_id: StringProperty(description="unique id of the rig this object belongs to")
+    # Root only.
+    source: PointerProperty(type=bpy.types.Object, description="the rigged mesh object")
+    model: StringProperty(description="bundled model name or checkpoint path")
+    rig_json: StringProperty(description="the encoded rig (canor_core.Rig.to_dict)")
+    cache_dir: StringProperty(subtype="DIR_PATH", description="folder for cache files (default: next to the .blend)")
+    # Blob only.
+    blob_index: IntProperty(default=-1)
+    rest_location: FloatVectorProperty(size=3)
+    rest_rotation: FloatVectorProperty(size=4, default=(1.0, 0.0, 0.0, 0.0))
+    rest_scale: FloatVectorProperty(size=3, default=(1.0, 1.0, 1.0))
+
+
+def _model_items(self, context):
+    items = [(name, name, f"the bundled {name} model") for name in models.bundled_names()]
+    return items + [("FILE", "Checkpoint file...", "a CANOR checkpoint (.safetensors) of your own")]
+
+
+class CanorScene(bpy.types.PropertyGroup):
+    """Per scene: the panel's settings."""
+
+    model: EnumProperty(name="Model", items=_model_items, description="category model used to rig")
+    checkpoint: StringProperty(name="Checkpoint", subtype="FILE_PATH", description="a .safetensors CANOR checkpoint")
+    bake_mode: EnumProperty(
+        name="Mode", default="KEEP",
+        items=[("KEEP", "Keep my mesh", "re-pose your mesh vertex by vertex (PC2 + Mesh Cache modifier)"),
+               ("REMESH", "Neural remesh", "the decoded marching-cubes mesh (Alembic + Mesh Sequence Cache)")])
+    resolution: IntProperty(name="Resolution", default=128, min=16, max=512,
+                            description="marching-cubes resolution of a neural remesh")
+    preview: BoolProperty(name="Live preview", default=False,
+                          description="re-decode a low-resolution preview when the frame or an empty changes")
+    preview_resolution: IntProperty(name="Preview resolution", default=48, min=16, max=128)
+    progress: IntProperty(name="Progress", subtype="PERCENTAGE", min=0, max=100)
+    busy: BoolProperty(default=False)
+
+
+CLASSES = (CanorObject, CanorScene)
+
+
+def attach() -> None:
+    bpy.types.Object.canor = PointerProperty(type=CanorObject)
+    bpy.types.Scene.canor = PointerProperty(type=CanorScene)
+
+
+def detach() -> None:
+    del bpy.types.Scene.canor
+    del bpy.types.Object.canor

@@ -1,0 +1,286 @@
+"""The add-on against bpy 5.0.1, headless: operators, the Python API and the CLI command."""
+
+import json
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+import canor_blender  # noqa: E402
+from canor_blender import api, cache, preview  # noqa: E402
+from canor_core import save_checkpoint  # noqa: E402
+from training.toy import toy_rest  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def checkpoint(fitted, tmp_path_factory):
+    model, _ = fitted
+    return str(save_checkpoint(tmp_path_factory.mktemp("ckpt") / "toy.safetensors", model, {"category": "toy"}))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def addon():
+    canor_blender.register()
+    yield
+    canor_blender.unregister()
+
+
+@pytest.fixture
+def scene(tmp_path):
+    """An empty scene saved in tmp_path (caches go next to the .blend) holding the toy mesh."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    m = toy_rest()
+    me = bpy.data.meshes.new("toy")
+    me.from_pydata(m.vertices.tolist(), [], m.faces.tolist())
+    me.update()
+    obj = bpy.data.objects.new("toy", me)
+    bpy.context.scene.collection.objects.link(obj)
+    obj.location = (1.0, 2.0, 0.5)
+    bpy.context.view_layer.objects.active = obj
+    bpy.context.scene.frame_start, bpy.context.scene.frame_end = 1, 3
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    return bpy.context.scene, obj
+
+
+def vertices(obj, evaluated=False) -> np.ndarray:
+    if evaluated:
+        obj = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    v = np.empty(len(obj.data.vertices) * 3, np.float32)
+    obj.data.vertices.foreach_get("co", v)
+    return v.reshape(-1, 3)
+
+
+def move_blob(root, k, offset, frame=3):
+    blob = api.blobs_of(root)[k]
+    blob.keyframe_insert("location", frame=1)
+    blob.location = np.asarray(blob.location) + offset
+    blob.keyframe_insert("location", frame=frame)
+    return blob
+
+
+def test_register_and_unregister_twice():
+    for _ in range(2):
+        canor_blender.unregister()
+        assert not hasattr(bpy.types.Object, "canor") and not hasattr(bpy.types, "CANOR_OT_rig")
+        canor_blender.register()
+    assert hasattr(bpy.types, "CANOR_OT_rig") and hasattr(bpy.types.Scene, "canor")
+
+
+def test_rig_makes_one_empty_per_blob_with_its_transform(scene, checkpoint):
+    sc, obj = scene
+    assert bpy.ops.canor.rig(model=checkpoint) == {"FINISHED"}
+    root = api.rig_of(obj)
+    blobs = api.blobs_of(root)
+    rigger, rig = api.load_rig(root)
+    rest = rig.rest_pose()
+    assert len(blobs) == rigger.cfg.n_blobs == len(root.children)
+    assert np.allclose(np.asarray(root.matrix_world), np.asarray(obj.matrix_world))
+    pose = api.read_pose(root)
+    assert np.allclose(pose.location, rest.location, atol=1e-5)
+    assert np.allclose(np.abs((pose.rotation * rest.rotation).sum(1)), 1.0, atol=1e-5)
+    assert np.allclose(pose.scale, 1.0, atol=1e-5)
+    radii = rig.radii()
+    for k, b in enumerate(blobs):
+        assert b.empty_display_type == "SPHERE" and b.name == f"toy blob {k:02d}"
+        assert np.allclose(b.empty_display_size * np.asarray(b.scale), radii[k], rtol=1e-4)
+    assert len({tuple(b.color) for b in blobs}) == len(blobs)
+    # Moving the root moves the whole character: the empties and the mesh object.
+    root.location.x += 1.0
+    bpy.context.view_layer.update()
+    assert np.isclose(obj.matrix_world.translation.x, 2.0, atol=1e-5)
+    assert np.allclose(api.read_pose(root).location, rest.location, atol=1e-5)
+
+
+def test_reset_pose_and_scale_edit(scene, checkpoint):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    b = api.blobs_of(root)[2]
+    b.location.z += 0.2
+    b.scale = np.asarray(b.scale) * 1.5
+    pose = api.read_pose(root)
+    assert np.allclose(pose.scale[2], 1.5, atol=1e-5)
+    assert bpy.ops.canor.reset_pose() == {"FINISHED"}
+    _, rig = api.load_rig(root)
+    assert np.allclose(api.read_pose(root).location, rig.rest_pose().location, atol=1e-5)
+
+
+def test_bake_keep_my_mesh_writes_a_pc2_that_plays(scene, checkpoint, tmp_path):
+    sc, obj = scene
+    rest = vertices(obj).copy()
+    root = api.rig_object(obj, checkpoint)
+    k = 3
+    move_blob(root, k, (0.0, 0.0, 0.15))
+    assert bpy.ops.canor.bake() == {"FINISHED"}
+    files = list(tmp_path.glob("*.pc2"))
+    assert len(files) == 1 and root.canor.rig_id in files[0].name
+    frames, start, sampling = cache.read_pc2(files[0])
+    assert frames.shape == (3, len(rest), 3) and start == 1 and sampling == 1
+    mod = obj.modifiers[0]
+    assert mod.type == "MESH_CACHE" and mod.frame_start == 1 and mod.filepath.startswith("//")
+    sc.frame_set(1)
+    at_rest = vertices(obj, evaluated=True)
+    assert np.allclose(at_rest, frames[0], atol=1e-5)
+    sc.frame_set(3)
+    moved = vertices(obj, evaluated=True)
+    assert np.allclose(moved, frames[2], atol=1e-5)
+    # The mesh moved near the blob that moved, and hardly far from it.
+    _, rig = api.load_rig(root)
+    center = rig.rest_pose().location[k]
+    d = np.linalg.norm(rest - center, axis=1)
+    shift = np.linalg.norm(moved - at_rest, axis=1)
+    assert shift[d < np.quantile(d, 0.05)].mean() > 0.05
+    assert shift[d < np.quantile(d, 0.05)].mean() > 3 * shift[d > np.quantile(d, 0.7)].mean()
+    assert np.array_equal(vertices(obj), rest)  # the mesh data itself is untouched
+
+
+def test_save_reload_and_bake_again_gives_the_same_cache(scene, checkpoint, tmp_path):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    move_blob(root, 1, (0.1, 0.0, 0.0))
+    first = api.bake(sc, root)
+    before = cache.read_pc2(first)[0]
+    bpy.ops.wm.save_mainfile()
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "shot.blend"))
+    sc = bpy.context.scene
+    root = api.rig_of(bpy.data.objects["toy"])
+    again = api.bake(sc, root)
+    assert again == first
+    assert np.allclose(cache.read_pc2(again)[0], before, atol=1e-6)
+
+
+def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint):
+    sc, obj = scene
+    v0, m0 = vertices(obj).copy(), np.asarray(obj.matrix_world).copy()
+    mods0 = [m.name for m in obj.modifiers]
+    root = api.rig_object(obj, checkpoint)
+    move_blob(root, 0, (0.0, 0.1, 0.0))
+    api.bake(sc, root)
+    api.bake(sc, root, mode="REMESH", resolution=32)
+    bpy.context.view_layer.objects.active = root
+    assert bpy.ops.canor.remove_rig() == {"FINISHED"}
+    bpy.context.view_layer.update()
+    assert [o.name for o in bpy.data.objects] == ["toy"]
+    assert [m.name for m in obj.modifiers] == mods0 and len(obj.constraints) == 0
+    assert np.array_equal(vertices(obj), v0) and np.array_equal(vertices(obj, evaluated=True), v0)
+    assert np.array_equal(np.asarray(obj.matrix_world), m0)
+
+
+def test_neural_remesh_bake_plays_an_alembic_cache(scene, checkpoint, tmp_path):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    move_blob(root, 1, (0.0, 0.0, 0.2))
+    assert bpy.ops.canor.bake(mode="REMESH") == {"FINISHED"}
+    assert len(list(tmp_path.glob("*.abc"))) == 1 and not list(tmp_path.glob(".*partial*"))
+    remesh = next(c for c in root.children if c.canor.role == "REMESH")
+    assert remesh.modifiers[0].type == "MESH_SEQUENCE_CACHE"
+    counts = []
+    for f in (1, 3):
+        sc.frame_set(f)
+        counts.append(len(remesh.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices))
+    assert min(counts) > 100 and counts[0] != counts[1]
+
+
+def test_a_cancelled_bake_writes_nothing(scene, checkpoint, tmp_path):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    steps = api.bake_steps(sc, root, 1, 3)
+    assert next(steps) == 1
+    steps.close()
+    assert list(tmp_path.iterdir()) == [tmp_path / "shot.blend"] and len(obj.modifiers) == 0
+    assert sc.frame_current == 1
+
+
+def test_bad_selections_report_and_change_nothing(scene, checkpoint, tmp_path):
+    sc, obj = scene
+    names = lambda: sorted(o.name for o in bpy.data.objects)  # noqa: E731
+    before = names()
+    bpy.context.view_layer.objects.active = None
+    with pytest.raises(RuntimeError, match="select a mesh object"):
+        bpy.ops.canor.rig(model=checkpoint)
+    empty = bpy.data.objects.new("empty mesh", bpy.data.meshes.new("empty"))
+    sc.collection.objects.link(empty)
+    bpy.context.view_layer.objects.active = empty
+    with pytest.raises(RuntimeError, match="has no faces"):
+        bpy.ops.canor.rig(model=checkpoint)
+    bpy.context.view_layer.objects.active = obj
+    with pytest.raises(RuntimeError, match="no such checkpoint file"):
+        bpy.ops.canor.rig(model=str(tmp_path / "nope.safetensors"))
+    with pytest.raises(RuntimeError, match="no bundled model named"):
+        bpy.ops.canor.rig(model="unicorn")
+    assert names() == sorted([*before, "empty mesh"]) and len(obj.constraints) == 0
+    root = api.rig_object(obj, checkpoint)
+    with pytest.raises(RuntimeError, match="already has a CANOR rig"):
+        bpy.ops.canor.rig(model=checkpoint)
+    bpy.data.objects.remove(api.blobs_of(root)[3])
+    n = len(bpy.data.objects)
+    with pytest.raises(RuntimeError, match="incomplete: blob empty 3"):
+        bpy.ops.canor.bake()
+    root.canor.rig_json = ""
+    with pytest.raises(RuntimeError, match="lost its data"):
+        bpy.ops.canor.reset_pose()
+    assert len(bpy.data.objects) == n and not list(tmp_path.glob("*.pc2"))
+
+
+def test_operator_and_python_api_give_the_same_result(scene, checkpoint, tmp_path):
+    sc, obj = scene
+    bpy.ops.canor.rig(model=checkpoint)
+    a = api.rig_of(obj)
+    move_blob(a, 2, (0.0, 0.0, 0.1))
+    bpy.ops.canor.bake()
+    by_operator = cache.read_pc2(next(tmp_path.glob(f"*{a.canor.rig_id}.pc2")))[0]
+    poses = api.export_poses(sc, a, tmp_path / "poses.json")
+    bpy.context.view_layer.objects.active = a
+    bpy.ops.canor.remove_rig()
+    b = api.rig_object(obj, checkpoint)
+    assert json.loads(a_json := b.canor.rig_json)["blobs"] == json.loads(a_json)["blobs"]
+    for frame, pose in api.read_poses(poses):
+        api.set_pose(b, pose, frame)
+    by_api = cache.read_pc2(api.bake(sc, b))[0]
+    assert np.allclose(by_operator, by_api, atol=1e-5)
+
+
+def test_preview_decodes_the_current_pose(scene, checkpoint):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    sc.canor.preview_resolution = 24
+    shown = preview.update(sc, root)
+    assert shown.parent == root and len(shown.data.polygons) > 10 and shown.hide_render
+    preview.clear(root)
+    assert all(c.canor.role != "PREVIEW" for c in root.children)
+
+
+def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    move_blob(root, 2, (0.0, 0.1, 0.1), frame=2)
+    sc.frame_end = 2
+    poses = api.export_poses(sc, root, tmp_path / "poses.json")
+    toy_rest().export(tmp_path / "toy.ply")
+    out = tmp_path / "out"
+    args = ["--mesh", str(tmp_path / "toy.ply"), "--model", checkpoint, "--poses", str(poses),
+            "--out", str(out), "--meshes", "obj"]
+    assert canor_blender.cli.main(args) == 0
+    assert (out / "toy_canor.blend").exists() and len(list(out.glob("*.pc2"))) == 1
+    assert sorted(p.name for p in (out / "frames").iterdir()) == ["toy_0001.obj", "toy_0002.obj"]
+    frames = cache.read_pc2(next(out.glob("*.pc2")))[0]
+    assert frames.shape[:2] == (2, len(toy_rest().vertices)) and not np.allclose(frames[0], frames[1])
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"--poses": "missing.json"}, "poses file not found"),
+    ({"--mesh": "missing.obj"}, "mesh file not found"),
+    ({"--model": "unicorn"}, "no bundled model named"),
+    ({"--mode": "sideways"}, "invalid choice"),
+    ({}, "the pose has 8 blobs"),
+])
+def test_cli_command_fails_with_one_line_on_bad_input(checkpoint, tmp_path, capsys, change, message):
+    (tmp_path / "poses.json").write_text(json.dumps({"format": "canor-poses", "version": 1, "frames": [
+        {"frame": 1, "pose": {"location": [[0, 0, 0]] * 8, "rotation": [[1, 0, 0, 0]] * 8}}]}))
+    toy_rest().export(tmp_path / "toy.ply")
+    opts = {"--mesh": str(tmp_path / "toy.ply"), "--model": checkpoint, "--poses": str(tmp_path / "poses.json"),
+            "--out": str(tmp_path / "out")}
+    opts.update({k: (str(tmp_path / v) if k in ("--poses", "--mesh") else v) for k, v in change.items()})
+    assert canor_blender.cli.main([x for kv in opts.items() for x in kv]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("canor_repose: error:") and message in err[0]
