@@ -86,42 +86,56 @@ def _edge_averaging(n_vertices: int, faces: np.ndarray | None) -> scipy.sparse.c
 class SurfaceTracker:
     """Re-poses one mesh, frame after frame, onto a decoded surface.
 
-    The rest weights and the edge structure are computed once; each call costs one blob
-    blend, ``iterations`` occupancy evaluations with gradients at V points, and
-    ``smoothing`` sparse averaging passes.
+    The rest weights and the edge structure are computed once. Each call costs one blob
+    blend, ``iterations`` occupancy evaluations with gradients, and a few sparse averaging
+    passes. On a mesh of more than ``max_queries`` vertices the pull is computed at a fixed,
+    seeded subset of them and spread to the rest over the mesh's edges (it is smoothed
+    anyway): a 10k-vertex mesh costs the decoder about a fifth of the queries.
 
     Shapes: rest_vertices (V, 3) normalized space, faces (F, 3) or None.
     """
 
-    def __init__(
-        self,
-        rest_vertices: np.ndarray,
-        faces: np.ndarray | None,
-        rest: Blobs,
-        c: float = 1.0,
-        iterations: int = 2,
-        max_step: float = 0.02,
-        smoothing: int = 2,
-        chunk: int = 32768,
-    ):
+    def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray | None, rest: Blobs, c: float = 1.0,
+                 iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
+                 spread: int = 3, chunk: int = 32768):
         self.rest = rest.detach().to("cpu")
         self.points = torch.as_tensor(np.asarray(rest_vertices), dtype=torch.float32)  # (V, 3)
         self.weights = skinning_weights(self.points, self.rest, c)  # (V, K)
         self.averaging = _edge_averaging(len(self.points), faces)
-        self.iterations, self.max_step, self.smoothing, self.chunk = iterations, max_step, smoothing, chunk
+        self.iterations, self.max_step, self.chunk = iterations, max_step, chunk
+        self.smoothing, self.spread = smoothing, spread
+        V = len(self.points)
+        self.queried = None  # (S,) vertex indices the decoder is asked at; None: all
+        if self.averaging is not None and V > max_queries:
+            self.queried = torch.from_numpy(np.sort(np.random.default_rng(0).permutation(V)[:max_queries]))
 
     def skin(self, posed: Blobs) -> torch.Tensor:
         """Blob skinning of the rest vertices. Shapes: -> (V, 3)"""
         return _blend(self.points, self.weights, self.rest, posed.detach().to("cpu"))
 
-    def _smooth(self, d: torch.Tensor) -> torch.Tensor:
+    def _smooth(self, d: np.ndarray, passes: int) -> np.ndarray:
         """Average a per-vertex field with its edge neighbours (half and half), a few passes."""
+        for _ in range(passes):
+            d = 0.5 * d + 0.5 * (self.averaging @ d)
+        return d
+
+    def _spread(self, d: torch.Tensor) -> np.ndarray:
+        """Displacements known at the queried vertices -> every vertex (normalized averaging
+        over at least ``spread`` rings, more until every vertex is reached), then smoothed."""
         if self.averaging is None:
-            return d
-        out = d.numpy()
-        for _ in range(self.smoothing):
-            out = 0.5 * out + 0.5 * (self.averaging @ out)
-        return torch.from_numpy(np.ascontiguousarray(out, np.float32))
+            return d.numpy()
+        if self.queried is None:
+            return self._smooth(d.numpy(), self.smoothing)
+        V = len(self.points)
+        known = np.zeros((V, 4), np.float32)  # displacement sum and weight, spread together
+        known[self.queried.numpy(), :3] = d.numpy()
+        known[self.queried.numpy(), 3] = 1.0
+        for done in range(64):  # at least `spread` rings, and on until every vertex is reached
+            if done >= self.spread and (known[:, 3] > 1e-6).all():
+                break
+            known = self._smooth(known, 1)
+        full = np.where(known[:, 3:] > 1e-6, known[:, :3] / np.maximum(known[:, 3:], 1e-6), 0.0)
+        return self._smooth(full, self.smoothing)
 
     def _newton_step(self, field: Callable[[torch.Tensor], torch.Tensor], p: torch.Tensor) -> torch.Tensor:
         """One clamped Newton step of every point toward the logit-0 level set. Shapes: (V, 3) -> (V, 3)"""
@@ -144,8 +158,9 @@ class SurfaceTracker:
         """
         p = self.skin(posed)
         if field is not None and self.iterations > 0:
-            skinned = p
+            start = p if self.queried is None else p[self.queried]
+            q = start
             for _ in range(self.iterations):
-                p = p + self._newton_step(field, p).to(p)
-            p = skinned + self._smooth(p - skinned)
+                q = q + self._newton_step(field, q).to(q)
+            p = p + torch.from_numpy(np.ascontiguousarray(self._spread(q - start), np.float32))
         return p.double().numpy()

@@ -40,6 +40,12 @@ def test_tracking_pulls_skinned_vertices_onto_the_level_set():
     assert abs(radii.mean() - 0.3) < 0.005 and radii.std() < 0.003
     # Without a field it is plain skinning; with max_step the pull per iteration is bounded.
     assert np.allclose(np.linalg.norm(track(one_blob(), None), axis=1), 0.25, atol=1e-5)
+    # On a big mesh the pull is computed at a subset of vertices and spread over the edges.
+    fine = trimesh.creation.icosphere(subdivisions=5, radius=0.25)
+    sparse = SurfaceTracker(fine.vertices, fine.faces, one_blob(), iterations=4, max_queries=1000)
+    assert len(sparse.queried) == 1000 < len(fine.vertices)
+    radii = np.linalg.norm(sparse(one_blob(), field), axis=1)
+    assert abs(radii.mean() - 0.3) < 0.005 and radii.std() < 0.005
     short = SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), iterations=1, max_step=0.02)
     assert np.linalg.norm(short(one_blob(), field), axis=1).max() < 0.25 + 0.02 + 1e-5
 

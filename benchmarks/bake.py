@@ -1,0 +1,93 @@
+"""Bake benchmark: seconds per baked frame of a ~10k-vertex mesh in both modes, headless.
+
+    python benchmarks/bake.py                          # a tiny-preset model fitted to the toy
+    python benchmarks/bake.py --checkpoint quadruped   # a bundled model or a checkpoint path
+
+Rigs the analytic toy quadruped meshed to about 10k vertices, keyframes one blob, and
+bakes the same frames three ways through the add-on's API: blob skinning only (no decoder,
+the baseline), keep-my-mesh (skinning + surface tracking, PC2) and neural remesh
+(marching cubes at --resolution, Alembic). Compare the ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import bpy  # noqa: E402
+
+import canor_blender  # noqa: E402
+from canor_blender import api  # noqa: E402
+from canor_core import PRESETS, CanorModel, save_checkpoint  # noqa: E402
+from canor_core.shapes import sdf_to_mesh, toy_quadruped_sdf  # noqa: E402
+from training.toy import fit_toy  # noqa: E402
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--checkpoint", help="bundled model name or checkpoint (default: a fitted tiny model)")
+    parser.add_argument("--fit-steps", type=int, default=150)
+    parser.add_argument("--frames", type=int, default=5)
+    parser.add_argument("--grid", type=int, default=112, help="toy meshing resolution (112: about 10k vertices)")
+    parser.add_argument("--resolution", type=int, default=128, help="neural remesh resolution")
+    args = parser.parse_args(argv)
+    torch.manual_seed(0)
+    tmp = Path(tempfile.mkdtemp(prefix="canor_bench_"))
+    checkpoint = args.checkpoint
+    if checkpoint is None:
+        model = CanorModel(PRESETS["tiny"])
+        fit_toy(model, steps=args.fit_steps)
+        checkpoint = str(save_checkpoint(tmp / "fitted.safetensors", model.eval(), {}))
+
+    canor_blender.register()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    mesh = sdf_to_mesh(toy_quadruped_sdf, res=args.grid)
+    me = bpy.data.meshes.new("toy")
+    me.from_pydata(mesh.vertices.tolist(), [], mesh.faces.tolist())
+    obj = bpy.data.objects.new("toy", me)
+    scene = bpy.context.scene
+    scene.collection.objects.link(obj)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "bench.blend"))
+    root = api.rig_object(obj, checkpoint)
+    blob = api.blobs_of(root)[0]
+    blob.keyframe_insert("location", frame=1)
+    blob.location.z += 0.1
+    blob.keyframe_insert("location", frame=args.frames)
+    rigger, rig = api.load_rig(root)
+    print(f"mesh: {len(mesh.vertices):,} vertices, {len(mesh.faces):,} faces; model {checkpoint} "
+          f"({sum(p.numel() for p in rigger.model.parameters()):,} parameters); {torch.get_num_threads()} threads")
+
+    def per_frame(fn) -> float:
+        fn()  # warm-up (model load, first-call allocations)
+        t0 = time.perf_counter()
+        fn()
+        return (time.perf_counter() - t0) / args.frames
+
+    skin = rigger.tracker(rig, mesh.vertices, mesh.faces, iterations=0)
+    poses = [p for _, p in api.frame_poses(scene, root, range(1, args.frames + 1))]
+    rows = [("blob skinning only (baseline)", per_frame(lambda: [skin(p) for p in poses]))]
+    rows.append(("keep my mesh (tracked, PC2)", per_frame(lambda: api.bake(scene, root, 1, args.frames, "KEEP",
+                                                                           progress=lambda _: None))))
+    rows.append((f"neural remesh {args.resolution}³ (Alembic)",
+                 per_frame(lambda: api.bake(scene, root, 1, args.frames, "REMESH", args.resolution,
+                                            progress=lambda _: None))))
+    base = rows[0][1]
+    print("| mode | s / frame | × baseline |\n|---|---|---|")
+    for name, sec in rows:
+        print(f"| {name} | {sec:.3f} | {sec / base:.1f} |")
+    frames = api.cache.read_pc2(next(tmp.glob("*.pc2")))[0]
+    print(f"PC2: {frames.shape[0]} frames x {frames.shape[1]:,} vertices; max move "
+          f"{np.abs(frames[-1] - frames[0]).max():.3f} (object units)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
