@@ -7,7 +7,7 @@
 Stages ``canor_blender`` as the extension's package, builds the ``canor`` wheel
 (``canor_core`` and the bundled models) from this checkout, downloads the runtime wheels
 pinned in pyproject.toml for each platform (Python 3.11, the ABI of Blender 4.2 to 5.0;
-numpy is left out: Blender bundles it), writes the wheel list into the *staged*
+numpy and setuptools are left out: Blender bundles them), writes the wheel list into the *staged*
 manifest (the committed one is never modified), validates it and builds with Blender's
 own extension tool, which ships inside the bpy wheel.
 """
@@ -30,7 +30,9 @@ PLATFORMS = {  # Blender platform -> pip platform tags
     "windows-x64": ["win_amd64"],
     "macos-arm64": [f"macosx_{v}_0_arm64" for v in (14, 13, 12, 11)],
 }
-BUNDLED_BY_BLENDER = {"numpy"}  # never ship a second numpy into Blender's Python
+# Blender's Python has these; a second copy (and setuptools' distutils .pth hook) in the
+# extension's site-packages would shadow or break them.
+BUNDLED_BY_BLENDER = {"numpy", "setuptools"}
 TRAINING_ONLY = {"libigl"}  # canor_core does not import these
 
 

@@ -56,36 +56,41 @@ class CANOR_OT_rig(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class CANOR_OT_reset_pose(bpy.types.Operator):
+class _RigAction:
+    """An operator that does one thing to the active rig (``act``) and reports failures."""
+
+    def act(self, context, root: bpy.types.Object) -> None:
+        raise NotImplementedError
+
+    def execute(self, context):
+        try:
+            self.act(context, _active_rig(context))
+        except Exception as exc:  # noqa: BLE001 - reported to the user
+            return _fail(self, exc)
+        return {"FINISHED"}
+
+
+class CANOR_OT_reset_pose(_RigAction, bpy.types.Operator):
     """Return every blob empty to its encoded rest transform"""
 
     bl_idname = "canor.reset_pose"
     bl_label = "Reset pose"
     bl_options = {"REGISTER", "UNDO"}
 
-    def execute(self, context):
-        try:
-            api.reset_pose(_active_rig(context))
-        except Exception as exc:  # noqa: BLE001
-            return _fail(self, exc)
-        return {"FINISHED"}
+    def act(self, context, root):
+        api.reset_pose(root)
 
 
-class CANOR_OT_remove_rig(bpy.types.Operator):
+class CANOR_OT_remove_rig(_RigAction, bpy.types.Operator):
     """Delete the rig, its modifiers and remesh; the mesh is left as it was before rigging"""
 
     bl_idname = "canor.remove_rig"
     bl_label = "Remove rig"
     bl_options = {"REGISTER", "UNDO"}
 
-    def execute(self, context):
-        try:
-            root = _active_rig(context)
-            preview.clear(root)
-            api.remove_rig(root)
-        except Exception as exc:  # noqa: BLE001
-            return _fail(self, exc)
-        return {"FINISHED"}
+    def act(self, context, root):
+        preview.clear(root)
+        api.remove_rig(root)
 
 
 class CANOR_OT_bake(bpy.types.Operator):
@@ -200,18 +205,14 @@ class CANOR_OT_import_poses(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
-class CANOR_OT_update_preview(bpy.types.Operator):
+class CANOR_OT_update_preview(_RigAction, bpy.types.Operator):
     """Decode the current pose into the low-resolution preview mesh now"""
 
     bl_idname = "canor.update_preview"
     bl_label = "Update preview"
 
-    def execute(self, context):
-        try:
-            preview.update(context.scene, _active_rig(context))
-        except Exception as exc:  # noqa: BLE001
-            return _fail(self, exc)
-        return {"FINISHED"}
+    def act(self, context, root):
+        preview.update(context.scene, root)
 
 
 CLASSES = (CANOR_OT_rig, CANOR_OT_reset_pose, CANOR_OT_remove_rig, CANOR_OT_bake, CANOR_OT_export_poses,
