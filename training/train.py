@@ -269,7 +269,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         step, history = extra["step"], extra["history"]
         say(f"[train] resumed from {ckpt_path} at step {step}")
     net = torch.nn.parallel.DistributedDataParallel(model) if env.enabled else model
-    say(f"[train] {cfg.category}: {model.num_parameters():,} parameters, {cfg.steps} steps, batch {cfg.batch_size}"
+    say(f"[train] {data.category}: {model.num_parameters():,} parameters, {cfg.steps} steps, batch {cfg.batch_size}"
         f" x {env.world} process(es), device {env.device}")
 
     def save(step_done: int) -> None:
