@@ -11,6 +11,7 @@ measures blob sanity, and writes into ``--models-dir`` (default: ``canor_core/mo
 
 * ``<name>.safetensors``: the checkpoint (safetensors + JSON);
 * ``<name>.json``: the evaluation and sanity numbers the card shows (tests re-measure them);
+* ``<name>.sample.ply``: the first test sequence's source mesh, for demos (``demo.py``);
 * ``<name>.md``: the model card: command, config, data, training time and hardware, the
   learning curve, the evaluation table next to the baselines, blob sanity.
 """
@@ -167,6 +168,8 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     train_minutes = sum(h.get("wall_s", 0.0) for h in history) / 60
     models_dir.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(ckpt, models_dir / f"{name}.safetensors")
+    # A sample the model never saw (the first test source) for demos and the add-on's users.
+    sequences[0].frames[0].mesh.export(models_dir / f"{name}.sample.ply")
     meta = dict(rigger.metadata)
     meta["parameters"] = f"{rigger.model.num_parameters():,}"
     meta["model_config"] = rigger.cfg.to_dict()

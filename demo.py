@@ -1,0 +1,171 @@
+"""The main job: re-pose a bundled sample mesh into a short animation, headless.
+
+    pip install -e '.[blender]' && python demo.py            # the first bundled model and its sample
+    python demo.py --model animals --mesh my_animal.obj --out out/demo
+
+Rigs the sample mesh with a bundled model through the Blender add-on's API, keyframes a few
+edits of its blobs (the lowest blob lifted, the highest turned, the most central one scaled
+up: category-agnostic edits an animator would make), bakes them onto the mesh (keep-my-mesh
+mode, PC2 + Mesh Cache modifier), and writes into ``--out``:
+
+* ``<mesh>_canor.blend``: the rig, its keyframes and the baked animation (open it in Blender);
+* ``<mesh>_<rig>.pc2``: the mesh cache; ``frames/*.obj``: the re-posed mesh at the keyframes;
+* ``poses.json``: the blob transforms per frame (``blender -b -c canor_repose --poses ...``);
+* ``strip.png``: the source and the re-posed keyframes side by side, rendered with Cycles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+KEYFRAMES = (1, 9, 17, 25)  # rest, lifted, turned, scaled
+
+
+def sample_mesh(model: str):
+    """The bundled sample of a bundled model: ``<name>.sample.ply`` beside its checkpoint."""
+    import trimesh
+
+    from canor_core.inference import resolve_model
+
+    path = resolve_model(model).with_suffix(".sample.ply")
+    if not path.exists():
+        raise SystemExit(f"error: model {model!r} has no bundled sample mesh ({path.name}); pass --mesh")
+    return trimesh.load(path, process=False), path.stem.replace(".sample", "")
+
+
+def edit_blobs(root, api) -> None:
+    """Keyframe three edits of the rest pose at KEYFRAMES (object space of the mesh)."""
+    from mathutils import Quaternion
+
+    blobs = api.blobs_of(root)
+    api.reset_pose(root)
+    for b in blobs:
+        for path in ("location", "rotation_quaternion", "scale"):
+            b.keyframe_insert(path, frame=KEYFRAMES[0])
+            b.keyframe_insert(path, frame=KEYFRAMES[-1] + 8)  # back to rest at the end
+    loc = np.array([b.canor.rest_location[:] for b in blobs])
+    height = float(np.ptp(loc[:, 2])) or 1.0
+    low, high = int(loc[:, 2].argmin()), int(loc[:, 2].argmax())
+    middle = int(np.linalg.norm(loc - loc.mean(0), axis=1).argmin())
+    lift = blobs[low]
+    lift.location = (*lift.location[:2], lift.location[2] + 0.25 * height)
+    lift.keyframe_insert("location", frame=KEYFRAMES[1])
+    turn = blobs[high]
+    turn.rotation_quaternion = Quaternion((0, 0, 1), 0.6) @ turn.rotation_quaternion
+    turn.keyframe_insert("rotation_quaternion", frame=KEYFRAMES[2])
+    grow = blobs[middle]
+    grow.scale = tuple(1.3 * s for s in grow.scale)
+    grow.keyframe_insert("scale", frame=KEYFRAMES[3])
+    print(f"[demo] edits: blob {low} lifted by {0.25 * height:.3f}, blob {high} turned 34°, blob {middle} x1.3")
+
+
+def render_strip(scene, obj, frames, path: Path, size: int = 240) -> None:
+    """Render the mesh object at each frame (Cycles, CPU) and put the images side by side."""
+    import bpy
+
+    cam = bpy.data.objects.new("demo camera", bpy.data.cameras.new("demo camera"))
+    scene.collection.objects.link(cam)
+    world = np.array([obj.matrix_world @ v.co for v in obj.data.vertices])
+    lo, hi = world.min(0), world.max(0)
+    center, extent = (lo + hi) / 2, float((hi - lo).max())
+    cam.location = tuple(center + np.array([1.6, -1.9, 0.9]) * extent)
+    track = cam.constraints.new("TRACK_TO")
+    empty = bpy.data.objects.new("demo target", None)
+    scene.collection.objects.link(empty)
+    empty.location = tuple(center)
+    track.target = empty
+    sun = bpy.data.objects.new("demo sun", bpy.data.lights.new("demo sun", "SUN"))
+    scene.collection.objects.link(sun)
+    sun.rotation_euler = (0.7, 0.2, 0.5)
+    scene.camera = cam
+    scene.render.engine = "CYCLES"
+    scene.cycles.device, scene.cycles.samples = "CPU", 8
+    scene.render.resolution_x = scene.render.resolution_y = size
+    scene.render.image_settings.file_format = "PNG"
+    for o in scene.objects:
+        if o.type == "EMPTY":
+            o.hide_render = True
+    tiles = []
+    for f in frames:
+        scene.frame_set(f)
+        scene.render.filepath = str(path.with_name(f".tile_{f}.png"))
+        bpy.ops.render.render(write_still=True)
+        img = bpy.data.images.load(scene.render.filepath)
+        tiles.append(np.array(img.pixels[:], np.float32).reshape(size, size, 4))
+        bpy.data.images.remove(img)
+        Path(scene.render.filepath).unlink()
+    strip = np.concatenate(tiles, axis=1)  # (size, size * n, 4), bottom row first as Blender stores it
+    out = bpy.data.images.new("strip", strip.shape[1], strip.shape[0], alpha=True)
+    out.pixels[:] = strip.ravel()
+    out.filepath_raw, out.file_format = str(path), "PNG"
+    out.save()
+    for o in (cam, empty, sun):
+        bpy.data.objects.remove(o)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", help="bundled model name or checkpoint path (default: the first bundled)")
+    parser.add_argument("--mesh", help="mesh file to re-pose (default: the model's bundled sample)")
+    parser.add_argument("--out", default="out/demo")
+    parser.add_argument("--no-render", action="store_true", help="skip the PNG strip")
+    args = parser.parse_args(argv)
+    try:
+        import bpy
+    except ImportError:
+        raise SystemExit("error: the demo runs Blender as a module: pip install -e '.[blender]'") from None
+    import trimesh
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import canor_blender
+    from canor_blender import api
+    from canor_core import bundled_models
+
+    model = args.model or next(iter(bundled_models()), None)
+    if model is None:
+        raise SystemExit("error: no bundled model; train one (python -m training.ship NAME ...) or pass --model")
+    mesh, name = (trimesh.load(args.mesh, force="mesh", process=False), Path(args.mesh).stem) if args.mesh \
+        else sample_mesh(model)
+    out = Path(args.out).resolve()
+    (out / "frames").mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+
+    if not hasattr(bpy.types.Object, "canor"):  # (already registered when run from the tests)
+        canor_blender.register()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(np.asarray(mesh.vertices).tolist(), [], np.asarray(mesh.faces).tolist())
+    obj = bpy.data.objects.new(name, me)
+    scene.collection.objects.link(obj)
+    scene.frame_start, scene.frame_end = KEYFRAMES[0], KEYFRAMES[-1] + 8
+    bpy.ops.wm.save_as_mainfile(filepath=str(out / f"{name}_canor.blend"))
+    try:
+        root = api.rig_object(obj, model)
+        print(f"[demo] rigged '{name}' ({len(mesh.vertices):,} vertices) with model {model}: "
+              f"{len(api.blobs_of(root))} blobs")
+        edit_blobs(root, api)
+        api.export_poses(scene, root, out / "poses.json")
+        cache = api.bake(scene, root)
+    except api.RigError as exc:
+        raise SystemExit(f"error: {exc}") from None
+    bpy.ops.wm.save_mainfile()
+    for f in KEYFRAMES:
+        scene.frame_set(f)
+        ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        verts = np.array([v.co[:] for v in ev.data.vertices])
+        trimesh.Trimesh(verts, mesh.faces, process=False).export(out / "frames" / f"{name}_{f:04d}.obj")
+    if not args.no_render:
+        render_strip(scene, obj, KEYFRAMES, out / "strip.png")
+    print(f"[demo] wrote {out / (name + '_canor.blend')}, {cache.name}, frames/, poses.json"
+          f"{'' if args.no_render else ', strip.png'} in {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
