@@ -284,3 +284,20 @@ def test_cli_command_fails_with_one_line_on_bad_input(checkpoint, tmp_path, caps
     assert canor_blender.cli.main([x for kv in opts.items() for x in kv]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("canor_repose: error:") and message in err[0]
+
+
+def test_live_preview_decodes_in_a_worker_and_shows_on_the_main_thread(scene, checkpoint):
+    import time
+
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    sc.canor.preview_resolution = 24
+    preview._schedule(root)  # what the depsgraph / frame handlers do (timers never fire headless)
+    preview._state["due"] = time.monotonic()  # skip the debounce delay
+    deadline = time.monotonic() + 60
+    while preview._tick() is not None and time.monotonic() < deadline:
+        time.sleep(0.02)  # the timer's next call
+    shown = next(c for c in root.children if c.canor.role == "PREVIEW")
+    assert len(shown.data.polygons) > 10 and preview._state["job"] is None
+    preview.detach()
+    preview.attach()
