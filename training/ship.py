@@ -61,7 +61,8 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
         norm = Normalization.of_points(np.asarray(source.vertices))
         rig = rigger.rig(source)
         opacity.append(rig.opacity())
-        targets = [t for t in range(1, len(seq.frames)) if len(seq.frames[t].mesh.vertices) == len(source.vertices)]
+        targets = [t for t in range(1, len(seq.frames))  # frames of one skinned mesh (not marching cubes)
+                   if np.array_equal(seq.frames[t].mesh.faces, source.faces)]
         if max_targets and len(targets) > max_targets:
             targets = [targets[i] for i in np.linspace(0, len(targets) - 1, max_targets).round().astype(int)]
         if not targets:
@@ -94,7 +95,7 @@ def _learning_curve(history: list[dict]) -> str:
     return "| step | wall (min) | val IoU | source unchanged |\n|---|---|---|---|\n" + "\n".join(rows)
 
 
-def _hardware() -> str:
+def hardware() -> str:
     device = (torch.cuda.get_device_name(0) if torch.cuda.is_available() else
               f"CPU ({os.cpu_count()} cores, {platform.machine()})")
     return f"{device}, torch {torch.__version__}, Python {platform.python_version()}"
@@ -177,7 +178,8 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
                "max_targets": max_targets, "resolution": resolution, "train_minutes": train_minutes,
                "weights_sha256": summary["weights_sha256"]}
     (models_dir / f"{name}.json").write_text(json.dumps(numbers, indent=1))
-    write_card(models_dir / f"{name}.md", name, command, meta, history, result, sanity, train_minutes, _hardware())
+    trained_on = meta.get("hardware") or f"{hardware()} (read when shipping; the run did not record it)"
+    write_card(models_dir / f"{name}.md", name, command, meta, history, result, sanity, train_minutes, trained_on)
     size = (models_dir / f"{name}.safetensors").stat().st_size / 1e6
     log(f"[ship] {name}: {models_dir / name}.safetensors ({size:.1f} MB), .json, .md "
         f"in {(time.perf_counter() - t0) / 60:.1f} min")

@@ -280,12 +280,14 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             states = gathered
         if not env.main:
             return
-        meta = {"category": data.category, "train_config": cfg.to_dict(), "step": step_done,
+        meta = {"category": data.category, "train_config": cfg.to_dict(), "step": step_done, "hardware": hardware,
                 "data": data.summary(), "history": history[-1:] if history else []}
         save_checkpoint(ckpt_path, model, meta)
         save_train_state(state_path, opt, {"step": step_done, "scheduler": sched.state_dict(),
                                            "samplers": states, "history": history})
 
+    hardware = (f"{env.world} x {torch.cuda.get_device_name(env.device)}" if env.device.type == "cuda" else
+                f"{env.world} process(es) on CPU ({os.cpu_count()} cores, {torch.get_num_threads()} threads each)")
     t0, last_log, losses, step_losses = time.perf_counter(), step, [], []
     net.train()
     while step < cfg.steps:

@@ -1,0 +1,39 @@
+"""The models that ship in canor_core/models: they load by name and their cards hold."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+import canor_core
+from canor_core.inference import MODELS_DIR
+from training.ship import reevaluate
+
+MODELS = sorted(canor_core.bundled_models())
+
+
+def test_at_least_one_model_ships():
+    assert "quadruped" in MODELS
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_bundled_model_loads_by_name_and_rigs_its_sample(name):
+    rigger = canor_core.load(name)
+    assert (MODELS_DIR / f"{name}.md").exists() and (MODELS_DIR / f"{name}.json").exists()
+    assert (MODELS_DIR / f"{name}.safetensors").stat().st_size < 8e6  # a few MB at most
+    sample = trimesh.load(MODELS_DIR / f"{name}.sample.ply", process=False)
+    rig = rigger.rig(sample)
+    assert rig.n_blobs == rigger.cfg.n_blobs and np.isfinite(rig.rest_pose().location).all()
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_bundled_model_card_matches_its_weights(name):
+    data_dir = canor_core.load(name).metadata["train_config"].get("data_dir")
+    if data_dir and not Path(data_dir).exists():
+        pytest.skip(f"{name} was trained on {data_dir}, which this machine lacks")
+    on_card, fresh = reevaluate(MODELS_DIR, name, n_sequences=1)
+    for seq, methods in fresh.items():
+        for method, metrics in methods.items():
+            for key in ("iou", "cd_l1", "cd_l2"):
+                assert np.isclose(metrics[key], on_card[seq][method][key], rtol=0.02, atol=2e-3), (seq, method, key)
