@@ -53,15 +53,15 @@ def edit_blobs(root, api) -> None:
     low, high = int(loc[:, 2].argmin()), int(loc[:, 2].argmax())
     middle = int(np.linalg.norm(loc - loc.mean(0), axis=1).argmin())
     lift = blobs[low]
-    lift.location = (*lift.location[:2], lift.location[2] + 0.25 * height)
+    lift.location = (*lift.location[:2], lift.location[2] + 0.4 * height)
     lift.keyframe_insert("location", frame=KEYFRAMES[1])
     turn = blobs[high]
-    turn.rotation_quaternion = Quaternion((0, 0, 1), 0.6) @ turn.rotation_quaternion
+    turn.rotation_quaternion = Quaternion((0, 0, 1), 0.8) @ turn.rotation_quaternion
     turn.keyframe_insert("rotation_quaternion", frame=KEYFRAMES[2])
     grow = blobs[middle]
-    grow.scale = tuple(1.3 * s for s in grow.scale)
+    grow.scale = tuple(1.5 * s for s in grow.scale)
     grow.keyframe_insert("scale", frame=KEYFRAMES[3])
-    print(f"[demo] edits: blob {low} lifted by {0.25 * height:.3f}, blob {high} turned 34°, blob {middle} x1.3")
+    print(f"[demo] edits: blob {low} lifted by {0.4 * height:.3f}, blob {high} turned 46°, blob {middle} x1.5")
 
 
 def render_strip(scene, obj, frames, path: Path, size: int = 240) -> None:
@@ -73,7 +73,7 @@ def render_strip(scene, obj, frames, path: Path, size: int = 240) -> None:
     world = np.array([obj.matrix_world @ v.co for v in obj.data.vertices])
     lo, hi = world.min(0), world.max(0)
     center, extent = (lo + hi) / 2, float((hi - lo).max())
-    cam.location = tuple(center + np.array([1.6, -1.9, 0.9]) * extent)
+    cam.location = tuple(center + np.array([0.9, -1.25, 0.5]) * extent)
     track = cam.constraints.new("TRACK_TO")
     empty = bpy.data.objects.new("demo target", None)
     scene.collection.objects.link(empty)
@@ -83,6 +83,9 @@ def render_strip(scene, obj, frames, path: Path, size: int = 240) -> None:
     scene.collection.objects.link(sun)
     sun.rotation_euler = (0.7, 0.2, 0.5)
     scene.camera = cam
+    if scene.world is None:
+        scene.world = bpy.data.worlds.new("demo world")
+    scene.world.color = (0.55, 0.6, 0.65)
     scene.render.engine = "CYCLES"
     scene.cycles.device, scene.cycles.samples = "CPU", 8
     scene.render.resolution_x = scene.render.resolution_y = size
@@ -144,6 +147,7 @@ def main(argv=None) -> int:
     obj = bpy.data.objects.new(name, me)
     scene.collection.objects.link(obj)
     scene.frame_start, scene.frame_end = KEYFRAMES[0], KEYFRAMES[-1] + 8
+    bpy.context.preferences.filepaths.save_version = 0  # no .blend1 backups in the output
     bpy.ops.wm.save_as_mainfile(filepath=str(out / f"{name}_canor.blend"))
     try:
         root = api.rig_object(obj, model)

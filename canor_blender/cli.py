@@ -108,6 +108,7 @@ def repose(argv: list[str]) -> Path:
         api.set_pose(root, pose, frame)
     scene.frame_start, scene.frame_end = frames[0], frames[-1]
     out.mkdir(parents=True, exist_ok=True)
+    bpy.context.preferences.filepaths.save_version = 0  # this process only: no .blend1 next to the output
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))  # caches go next to it, referenced relatively
     mode = "KEEP" if args.mode == "keep" else "REMESH"
     cache = api.bake(scene, root, frames[0], frames[-1], mode, args.resolution)

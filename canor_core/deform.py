@@ -105,6 +105,7 @@ class SurfaceTracker:
         self.iterations, self.max_step, self.chunk = iterations, max_step, chunk
         self.smoothing, self.spread = smoothing, spread
         V = len(self.points)
+        self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) vertex indices the decoder is asked at; None: all
         if self.averaging is not None and V > max_queries:
             self.queried = torch.from_numpy(np.sort(np.random.default_rng(0).permutation(V)[:max_queries]))
@@ -150,6 +151,21 @@ class SurfaceTracker:
             steps.append(step * (self.max_step / norm.clamp_min(self.max_step)))
         return torch.cat(steps)
 
+    def _pull(self, field: Callable[[torch.Tensor], torch.Tensor], start: torch.Tensor) -> torch.Tensor:
+        """Newton iterations from ``start`` toward the level set. Shapes: (S, 3) -> (S, 3) displacement"""
+        q = start
+        for _ in range(self.iterations):
+            q = q + self._newton_step(field, q).to(q)
+        return q - start
+
+    def set_rest_field(self, field: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        """The decoded surface of the rest pose. The rest mesh's own pull toward it (the
+        decoder's reconstruction error, not motion) is then subtracted from every frame's
+        pull, carried along by the blobs' blended linear motion: at the rest pose the mesh is
+        returned as it is, and a decoder that is off by a little everywhere moves nothing."""
+        sub = self.points if self.queried is None else self.points[self.queried]
+        self.rest_pull = self._pull(field, sub)  # (S, 3)
+
     def __call__(self, posed: Blobs, field: Callable[[torch.Tensor], torch.Tensor] | None) -> np.ndarray:
         """The rest mesh in a pose: skinned, then (with a field) tracked onto its surface.
 
@@ -159,8 +175,11 @@ class SurfaceTracker:
         p = self.skin(posed)
         if field is not None and self.iterations > 0:
             start = p if self.queried is None else p[self.queried]
-            q = start
-            for _ in range(self.iterations):
-                q = q + self._newton_step(field, q).to(q)
-            p = p + torch.from_numpy(np.ascontiguousarray(self._spread(q - start), np.float32))
+            pull = self._pull(field, start)
+            if self.rest_pull is not None:
+                w = self.weights if self.queried is None else self.weights[self.queried]
+                A, _, _ = _blob_motions(self.rest, posed.detach().to("cpu"))
+                A_blend = torch.einsum("sk,kij->sij", w, A.to(w))  # (S, 3, 3)
+                pull = pull - torch.einsum("sij,sj->si", A_blend, self.rest_pull)
+            p = p + torch.from_numpy(np.ascontiguousarray(self._spread(pull), np.float32))
         return p.double().numpy()

@@ -347,9 +347,11 @@ class Rigger:
         return mesh
 
     def tracker(self, rig: Rig, vertices: np.ndarray, faces: np.ndarray | None = None,
-                **options: Any) -> Callable[[Pose | None], np.ndarray]:
+                relative_to_rest: bool = True, **options: Any) -> Callable[[Pose | None], np.ndarray]:
         """A function re-posing one object-space mesh (the user's own vertices) per pose:
         blob skinning, then tracking onto the decoded surface (``canor_core.deform``).
+        ``relative_to_rest``: track only the change of the decoded surface from the rest pose
+        (the rest pose gives the mesh back unchanged; see ``SurfaceTracker.set_rest_field``).
         ``options`` go to ``SurfaceTracker`` (``iterations=0`` for skinning only).
 
         Shapes: vertices (V, 3), faces (F, 3); the function maps a pose to (V, 3).
@@ -363,11 +365,17 @@ class Rigger:
         norm = rig.normalization
         track = SurfaceTracker(norm.to_normalized(verts), faces, rig.blobs, c=self.cfg.kernel_c, **options)
 
+        def decoded(posed: Blobs):
+            return self.field(self.model.decode(posed, self.features(rig))["tokens"])
+
+        if track.iterations and relative_to_rest:
+            with torch.no_grad():
+                track.set_rest_field(decoded(self.posed_blobs(rig, None)))
+
         @torch.no_grad()
         def repose_vertices(pose: Pose | None) -> np.ndarray:
             posed = self.posed_blobs(rig, pose)
-            field = self.field(self.model.decode(posed, self.features(rig))["tokens"]) if track.iterations else None
-            return norm.to_object(track(posed, field))
+            return norm.to_object(track(posed, decoded(posed) if track.iterations else None))
 
         return repose_vertices
 

@@ -59,15 +59,26 @@ def rigger(fitted, tmp_path_factory):
 def test_tracker_lands_the_users_mesh_closer_to_the_decoded_surface(rigger, toy_mesh):
     rig = rigger.rig(toy_mesh)
     pose = rigger.pose_of(toy_pose_mesh((1.5, 0.12)), rig)
-    tracked = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces)(pose)
+    absolute = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces, relative_to_rest=False)(pose)
     skinned = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces, iterations=0)(pose)
-    assert tracked.shape == toy_mesh.vertices.shape and np.isfinite(tracked).all()
+    assert absolute.shape == toy_mesh.vertices.shape and np.isfinite(absolute).all()
 
     def distance_in_logits(v):  # |logit| of the decoded occupancy: 0 on the surface
         p = np.clip(rigger.occupancy(rig, v, pose), 1e-6, 1 - 1e-6)
         return np.abs(np.log(p) - np.log1p(-p))
 
-    assert np.median(distance_in_logits(tracked)) < 0.5 * np.median(distance_in_logits(skinned))
+    assert np.median(distance_in_logits(absolute)) < 0.5 * np.median(distance_in_logits(skinned))
+
+
+def test_tracking_relative_to_rest_keeps_the_rest_mesh_and_tracks_the_change(rigger, toy_mesh):
+    rig = rigger.rig(toy_mesh)
+    move = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces)  # relative to rest: the default
+    assert np.abs(move(None) - toy_mesh.vertices).max() < 1e-5  # the decoder's rest error is not applied
+    assert np.abs(move(rig.rest_pose()) - toy_mesh.vertices).max() < 1e-4
+    pose = rigger.pose_of(toy_pose_mesh((1.5, 0.12)), rig)
+    skinned = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces, iterations=0)(pose)
+    tracked = move(pose)
+    assert np.abs(tracked - skinned).max() > 1e-3  # the surface's change in this pose moved it
     # At the rest pose with no pull, the mesh is given back unchanged.
     rest = rigger.tracker(rig, toy_mesh.vertices, iterations=0)(None)
     assert np.abs(rest - toy_mesh.vertices).max() < 1e-5
