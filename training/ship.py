@@ -11,7 +11,8 @@ measures blob sanity, and writes into ``--models-dir`` (default: ``canor_core/mo
 
 * ``<name>.safetensors``: the checkpoint (safetensors + JSON);
 * ``<name>.json``: the evaluation and sanity numbers the card shows (tests re-measure them);
-* ``<name>.sample.ply``: the first test sequence's source mesh, for demos (``demo.py``);
+* ``<name>.sample.ply``: a test source mesh (of a wholly held-out identity when there is one),
+  for demos (``demo.py``);
 * ``<name>.md``: the model card: command, config, data, training time and hardware, the
   learning curve, the evaluation table next to the baselines, blob sanity.
 """
@@ -169,8 +170,10 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     train_minutes = sum(h.get("wall_s", 0.0) for h in history) / 60
     models_dir.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(ckpt, models_dir / f"{name}.safetensors")
-    # A sample the model never saw (the first test source) for demos and the add-on's users.
-    sequences[0].frames[0].mesh.export(models_dir / f"{name}.sample.ply")
+    # A sample the model never saw for demos and the add-on's users: the first test source,
+    # of an identity held out whole when the run has one.
+    unseen = [s for s in sequences if s.name.split("/")[0] in set(cfg.test_identities)]
+    (unseen or sequences)[0].frames[0].mesh.export(models_dir / f"{name}.sample.ply")
     meta = dict(rigger.metadata)
     meta["parameters"] = f"{rigger.model.num_parameters():,}"
     meta["model_config"] = rigger.cfg.to_dict()
