@@ -97,13 +97,13 @@ class SurfaceTracker:
 
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray | None, rest: Blobs, c: float = 1.0,
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
-                 spread: int = 3, chunk: int = 32768):
+                 spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768):
         self.rest = rest.detach().to("cpu")
         self.points = torch.as_tensor(np.asarray(rest_vertices), dtype=torch.float32)  # (V, 3)
         self.weights = skinning_weights(self.points, self.rest, c)  # (V, K)
         self.averaging = _edge_averaging(len(self.points), faces)
         self.iterations, self.max_step, self.chunk = iterations, max_step, chunk
-        self.smoothing, self.spread = smoothing, spread
+        self.smoothing, self.spread, self.motion_scale = smoothing, spread, motion_scale
         V = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) vertex indices the decoder is asked at; None: all
@@ -162,7 +162,9 @@ class SurfaceTracker:
         """The decoded surface of the rest pose. The rest mesh's own pull toward it (the
         decoder's reconstruction error, not motion) is then subtracted from every frame's
         pull, carried along by the blobs' blended linear motion: at the rest pose the mesh is
-        returned as it is, and a decoder that is off by a little everywhere moves nothing."""
+        returned as it is, and a decoder that is off by a little everywhere moves nothing.
+        The correction is also faded out where the blobs moved a vertex by less than
+        ``motion_scale`` (normalized units), so parts the pose leaves alone stay exact."""
         sub = self.points if self.queried is None else self.points[self.queried]
         self.rest_pull = self._pull(field, sub)  # (S, 3)
 
@@ -181,5 +183,11 @@ class SurfaceTracker:
                 A, _, _ = _blob_motions(self.rest, posed.detach().to("cpu"))
                 A_blend = torch.einsum("sk,kij->sij", w, A.to(w))  # (S, 3, 3)
                 pull = pull - torch.einsum("sij,sj->si", A_blend, self.rest_pull)
-            p = p + torch.from_numpy(np.ascontiguousarray(self._spread(pull), np.float32))
+            correction = torch.from_numpy(np.ascontiguousarray(self._spread(pull), np.float32))
+            if self.rest_pull is not None and self.motion_scale:
+                # Only where the blobs moved the mesh: elsewhere the pose did not change the
+                # shape, and what the decoder changes there is its own noise.
+                moved = (p - self.points).norm(dim=-1, keepdim=True)  # (V, 1)
+                correction = correction * (moved / self.motion_scale).clamp(max=1.0)
+            p = p + correction
         return p.double().numpy()
