@@ -37,3 +37,26 @@ def test_bundled_model_card_matches_its_weights(name):
         for method, metrics in methods.items():
             for key in ("iou", "cd_l1", "cd_l2"):
                 assert np.isclose(metrics[key], on_card[seq][method][key], rtol=0.02, atol=2e-3), (seq, method, key)
+
+
+def test_fish_model_reposes_a_test_shape_closer_than_leaving_it_unchanged():
+    """The shipped fish re-poses its held-out test source toward a later frame of the same
+    fish: closer (volumetric IoU) to that frame than the source left as it is."""
+    from canor_core.inference import Normalization
+    from training.metrics import iou_points
+    from training.ship import test_sequences
+    from training.train import TrainConfig
+
+    rigger = canor_core.load("fish")
+    seq = test_sequences(TrainConfig.from_dict(rigger.metadata["train_config"]))[0]
+    source, target = seq.frames[0], seq.frames[-1]
+    norm = Normalization.of_points(np.asarray(source.mesh.vertices))
+    probe = norm.to_object(iou_points(50_000, 0))
+    rig = rigger.rig(source.mesh)
+    reposed = rigger.occupancy(rig, probe, rigger.pose_of(target.mesh, rig)) > 0.5
+    truth, unchanged = target.inside(probe), source.inside(probe)
+
+    def iou(a, b):
+        return (a & b).sum() / (a | b).sum()
+
+    assert iou(reposed, truth) > iou(unchanged, truth) + 0.05
