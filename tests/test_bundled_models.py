@@ -43,12 +43,11 @@ def test_fish_model_reposes_a_test_shape_closer_than_leaving_it_unchanged():
     """The shipped fish re-poses its held-out test source toward a later frame of the same
     fish: closer (volumetric IoU) to that frame than the source left as it is."""
     from canor_core.inference import Normalization
+    from training.evaluate import run_test_sequences
     from training.metrics import iou_points
-    from training.ship import test_sequences
-    from training.train import TrainConfig
 
     rigger = canor_core.load("fish")
-    seq = test_sequences(TrainConfig.from_dict(rigger.metadata["train_config"]))[0]
+    seq = run_test_sequences(rigger.metadata["train_config"])[0]
     source, target = seq.frames[0], seq.frames[-1]
     norm = Normalization.of_points(np.asarray(source.mesh.vertices))
     probe = norm.to_object(iou_points(50_000, 0))

@@ -81,6 +81,17 @@ def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max
     return out
 
 
+def run_test_sequences(train_config: dict, log=print) -> list[EvalSequence]:
+    """The held-out test split of a training run, from its ``TrainConfig`` as a dict (what a
+    checkpoint's metadata records under "train_config")."""
+    tc = train_config
+    if tc.get("data_dir"):
+        return mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
+                                   tc.get("max_frames"), log=log)
+    return procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
+                                     tc.get("max_frames"))
+
+
 def _scores(pred_inside: np.ndarray, pred_surface: np.ndarray, true_inside: np.ndarray,
             true_surface: np.ndarray) -> dict[str, float]:
     return {"iou": volumetric_iou(pred_inside, true_inside), **chamfer(pred_surface, true_surface)}
@@ -162,12 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     if not tc:
         print(f"error: {args.checkpoint} records no training config, so its test split is unknown", file=sys.stderr)
         return 2
-    if tc.get("data_dir"):
-        sequences = mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
-                                        tc.get("max_frames"))
-    else:
-        sequences = procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
-                                              tc.get("max_frames"))
+    sequences = run_test_sequences(tc)
     result = evaluate(rigger, sequences, args.max_targets, args.resolution)
     result["checkpoint"] = {"path": args.checkpoint, "model_id": rigger.model_id, "step": rigger.metadata.get("step")}
     out = Path(args.out) if args.out else Path(args.checkpoint).parent

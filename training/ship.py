@@ -35,15 +35,8 @@ import torch
 from canor_core import Rigger
 from canor_core.inference import MODELS_DIR, Normalization
 
-from .evaluate import EvalSequence, evaluate, markdown_table, mesh_test_sequences, procedural_test_sequences
+from .evaluate import EvalSequence, evaluate, markdown_table, run_test_sequences
 from .train import TRAIN_PRESETS, TrainConfig, build_config, parse_overrides, train
-
-
-def test_sequences(cfg: TrainConfig, log=print) -> list[EvalSequence]:
-    """The run's held-out test split, as the evaluation reads it."""
-    if cfg.data_dir:
-        return mesh_test_sequences(cfg.data_dir, cfg.test_identities, cfg.frame_step, cfg.max_frames, log=log)
-    return procedural_test_sequences(cfg.category, cfg.n_identities, cfg.sequences_per_identity, cfg.max_frames)
 
 
 def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | None = None) -> dict:
@@ -163,7 +156,7 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
         raise RuntimeError(f"training stopped at step {summary['step']} of {cfg.steps}")
     ckpt = Path(cfg.out_dir) / "checkpoint.safetensors"
     rigger = Rigger.load(ckpt)
-    sequences = test_sequences(cfg, log=log)
+    sequences = run_test_sequences(cfg.to_dict(), log=log)
     result = evaluate(rigger, sequences, max_targets=max_targets, resolution=resolution, log=log)
     sanity = blob_sanity(rigger, sequences, max_targets)
     history = summary["history"]
@@ -194,8 +187,7 @@ def reevaluate(models_dir: Path, name: str, n_sequences: int = 2, log=print) -> 
     card's settings. -> (card's per-sequence numbers, fresh ones), for drift checks."""
     card = json.loads((models_dir / f"{name}.json").read_text())
     rigger = Rigger.load(models_dir / f"{name}.safetensors")
-    cfg = TrainConfig.from_dict(rigger.metadata["train_config"])
-    sequences = test_sequences(cfg, log=log)[:n_sequences]
+    sequences = run_test_sequences(rigger.metadata["train_config"], log=log)[:n_sequences]
     fresh = evaluate(rigger, sequences, card["max_targets"], card["resolution"], log=log)["sequences"]
     return {k: card["evaluation"]["sequences"][k] for k in fresh}, fresh
 
