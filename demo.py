@@ -135,17 +135,14 @@ def main(argv=None) -> int:
     mesh, name = (trimesh.load(args.mesh, force="mesh", process=False), Path(args.mesh).stem) if args.mesh \
         else sample_mesh(model)
     out = Path(args.out).resolve()
-    (out / "frames").mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
     if not hasattr(bpy.types.Object, "canor"):  # (already registered when run from the tests)
         canor_blender.register()
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
-    me = bpy.data.meshes.new(name)
-    me.from_pydata(np.asarray(mesh.vertices).tolist(), [], np.asarray(mesh.faces).tolist())
-    obj = bpy.data.objects.new(name, me)
-    scene.collection.objects.link(obj)
+    obj = api.new_mesh_object(scene.collection, name, mesh.vertices, mesh.faces)
     scene.frame_start, scene.frame_end = KEYFRAMES[0], KEYFRAMES[-1] + 8
     bpy.context.preferences.filepaths.save_version = 0  # no .blend1 backups in the output
     bpy.ops.wm.save_as_mainfile(filepath=str(out / f"{name}_canor.blend"))
@@ -159,11 +156,7 @@ def main(argv=None) -> int:
     except api.RigError as exc:
         raise SystemExit(f"error: {exc}") from None
     bpy.ops.wm.save_mainfile()
-    for f in KEYFRAMES:
-        scene.frame_set(f)
-        ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-        verts = np.array([v.co[:] for v in ev.data.vertices])
-        trimesh.Trimesh(verts, mesh.faces, process=False).export(out / "frames" / f"{name}_{f:04d}.obj")
+    canor_blender.cli.write_frame_meshes(scene, obj, list(KEYFRAMES), out / "frames", "obj")
     if not args.no_render:
         render_strip(scene, obj, KEYFRAMES, out / "strip.png")
     print(f"[demo] wrote {out / (name + '_canor.blend')}, {cache.name}, frames/, poses.json"

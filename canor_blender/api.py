@@ -42,15 +42,36 @@ def mesh_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
     """The object's own mesh (no modifiers), object space. -> vertices (V, 3), triangles (F, 3)"""
     if obj is None or obj.type != "MESH":
         raise RigError("select a mesh object to rig")
-    me = obj.data
-    if len(me.vertices) == 0 or len(me.polygons) == 0:
+    if len(obj.data.vertices) == 0 or len(obj.data.polygons) == 0:
         raise RigError(f"mesh '{obj.name}' has no faces to rig")
+    return mesh_data(obj.data)
+
+
+def mesh_data(me: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh datablock's vertices and triangles. -> (V, 3) float64, (F, 3) int32"""
     verts = np.empty(len(me.vertices) * 3, np.float32)
     me.vertices.foreach_get("co", verts)
     me.calc_loop_triangles()
     tris = np.empty(len(me.loop_triangles) * 3, np.int32)
     me.loop_triangles.foreach_get("vertices", tris)
     return verts.reshape(-1, 3).astype(np.float64), tris.reshape(-1, 3)
+
+
+def fill_mesh(me: bpy.types.Mesh, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Replace a mesh datablock's geometry. Shapes: vertices (V, 3), faces (F, 3)"""
+    me.clear_geometry()
+    me.from_pydata(np.asarray(vertices).tolist(), [], np.asarray(faces).tolist())
+    me.update()
+
+
+def new_mesh_object(collection: bpy.types.Collection, name: str, vertices: np.ndarray,
+                    faces: np.ndarray) -> bpy.types.Object:
+    """A new mesh object from arrays, linked into ``collection``."""
+    me = bpy.data.meshes.new(name)
+    fill_mesh(me, vertices, faces)
+    obj = bpy.data.objects.new(name, me)
+    collection.objects.link(obj)
+    return obj
 
 
 def rig_of(obj: bpy.types.Object | None) -> bpy.types.Object | None:
@@ -289,8 +310,10 @@ def cache_folder(root: bpy.types.Object) -> Path:
     return Path(bpy.path.abspath("//"))
 
 
-def _cache_file(root: bpy.types.Object, kind: str) -> Path:
+def _cache_file(root: bpy.types.Object, mode: str) -> Path:
+    """The rig's cache for a bake mode: PC2 (KEEP) or Alembic (REMESH)."""
     stem = Path(bpy.data.filepath).stem if bpy.data.filepath else "untitled"
+    kind = "pc2" if mode == "KEEP" else "abc"
     return cache.cache_path(cache_folder(root), stem, root.canor.source.name, root.canor.rig_id, kind)
 
 
@@ -314,7 +337,7 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
         raise RigError(f"unknown bake mode {mode!r} (KEEP or REMESH)")
     blobs = blobs_of(root)
     rigger, rig = load_rig(root)
-    path = _cache_file(root, "pc2" if mode == "KEEP" else "abc")
+    path = _cache_file(root, mode)
     source = root.canor.source
     frames = range(frame_start, frame_end + 1)
     results = []
@@ -349,7 +372,7 @@ def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None
     progress = progress or cache.Progress(f"baking '{root.name}' ({mode.lower()})", frame_end - frame_start + 1)
     for done in bake_steps(scene, root, frame_start, frame_end, mode, resolution):
         progress(done)
-    return _cache_file(root, "pc2" if mode == "KEEP" else "abc")
+    return _cache_file(root, mode)
 
 
 def _attach_mesh_cache(obj: bpy.types.Object, path: Path, frame_start: int) -> None:
@@ -377,9 +400,7 @@ def _write_alembic(scene: bpy.types.Scene, path: Path, frames: range, meshes: li
     def rebuild(scene, depsgraph=None):
         m = by_frame.get(scene.frame_current)
         if m is not None:
-            me.clear_geometry()
-            me.from_pydata(np.asarray(m.vertices).tolist(), [], np.asarray(m.faces).tolist())
-            me.update()
+            fill_mesh(me, m.vertices, m.faces)
 
     selected = [o for o in scene.objects if o.select_get()]
     active = bpy.context.view_layer.objects.active

@@ -11,6 +11,7 @@ import os
 import re
 import struct
 import tempfile
+import time
 from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
@@ -81,14 +82,11 @@ class Progress:
     """Prints headless progress at most every ``every`` seconds (and the last step)."""
 
     def __init__(self, what: str, total: int, printer: Callable[[str], None] = print, every: float = 1.0):
-        import time
-
-        self._time = time.monotonic
         self.what, self.total, self.printer, self.every = what, total, printer, every
-        self._start = self._last = self._time()
+        self._start = self._last = time.monotonic()
 
     def __call__(self, done: int) -> None:
-        now = self._time()
+        now = time.monotonic()
         if done < self.total and now - self._last < self.every:
             return
         self._last = now

@@ -15,7 +15,6 @@ import sys
 from pathlib import Path
 
 import bpy
-import numpy as np
 
 from . import api
 
@@ -64,31 +63,23 @@ def _load_mesh_object(path: Path, name: str | None) -> bpy.types.Object:
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise api.RigError(f"{path} holds no triangle mesh")
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    me = bpy.data.meshes.new(path.stem)
-    me.from_pydata(np.asarray(mesh.vertices).tolist(), [], np.asarray(mesh.faces).tolist())
-    me.update()
-    obj = bpy.data.objects.new(path.stem, me)
-    bpy.context.scene.collection.objects.link(obj)
-    return obj
+    return api.new_mesh_object(bpy.context.scene.collection, path.stem, mesh.vertices, mesh.faces)
 
 
-def _write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str) -> None:
+def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str) -> None:
+    """The object's evaluated mesh (modifiers and caches applied) at each frame, one file each:
+    ``<object>_<frame>.<fmt>``."""
     import trimesh
 
     folder.mkdir(parents=True, exist_ok=True)
     for f in frames:
         scene.frame_set(f)
         ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-        me = ev.to_mesh()
         try:
-            me.calc_loop_triangles()
-            v = np.empty(len(me.vertices) * 3, np.float32)
-            me.vertices.foreach_get("co", v)
-            t = np.empty(len(me.loop_triangles) * 3, np.int32)
-            me.loop_triangles.foreach_get("vertices", t)
+            verts, tris = api.mesh_data(ev.to_mesh())
         finally:
             ev.to_mesh_clear()
-        out = trimesh.Trimesh(v.reshape(-1, 3), t.reshape(-1, 3), process=False)
+        out = trimesh.Trimesh(verts, tris, process=False)
         out.export(str(folder / f"{obj.name.replace(' ', '_')}_{f:04d}.{fmt}"))
 
 
@@ -115,7 +106,7 @@ def repose(argv: list[str]) -> Path:
     bpy.ops.wm.save_mainfile()
     if args.meshes != "none":
         shown = obj if mode == "KEEP" else next(c for c in root.children if c.canor.role == "REMESH")
-        _write_frame_meshes(scene, shown, frames, out / "frames", args.meshes)
+        write_frame_meshes(scene, shown, frames, out / "frames", args.meshes)
     print(f"[canor] wrote {blend} and {cache}")
     return blend
 

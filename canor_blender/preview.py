@@ -35,10 +35,7 @@ def _preview_object(root: bpy.types.Object) -> bpy.types.Object:
 
 
 def _show(root: bpy.types.Object, vertices: np.ndarray, faces: np.ndarray) -> None:
-    me = _preview_object(root).data
-    me.clear_geometry()
-    me.from_pydata(vertices.tolist(), [], faces.tolist())
-    me.update()
+    api.fill_mesh(_preview_object(root).data, vertices, faces)
 
 
 def update(scene: bpy.types.Scene, root: bpy.types.Object) -> bpy.types.Object:
