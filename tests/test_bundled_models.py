@@ -32,7 +32,7 @@ def test_bundled_model_card_matches_its_weights(name):
     data_dir = canor_core.load(name).metadata["train_config"].get("data_dir")
     if data_dir and not Path(data_dir).exists():
         pytest.skip(f"{name} was trained on {data_dir}, which this machine lacks")
-    on_card, fresh = reevaluate(MODELS_DIR, name, n_sequences=1)
+    on_card, fresh = reevaluate(MODELS_DIR, name, n_sequences=2)  # the procedural splits hold one
     for seq, methods in fresh.items():
         for method, metrics in methods.items():
             for key in ("iou", "cd_l1", "cd_l2"):

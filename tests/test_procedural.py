@@ -73,3 +73,27 @@ def test_pair_sampler_batches_and_rejects_oversized_requests():
     assert batch["grid_occupancy"].shape == (3, 512)
     with pytest.raises(ValueError, match="exceed"):
         PairSampler([seq], n_points=1000, n_queries=200)
+
+
+@pytest.mark.parametrize("name,t", [("quadruped", 8), ("fish", 6), ("laptop", 10)])
+def test_parts_carry_the_shape_with_them(name, t):
+    """Points inside a part at frame 0, carried by their nearest part's rigid frame, are
+    inside at frame t; left where they were, many fall out (the parts really move)."""
+    from training.ship import _apply, nearest_parts
+
+    cat = CATEGORIES[name]
+    names, seg0, f0 = cat.frame_parts(1, 0, 0)
+    _, _, ft = cat.frame_parts(1, 0, t)
+    assert np.allclose(np.einsum("pji,pjk->pik", f0[:, :3, :3], f0[:, :3, :3]), np.eye(3))  # rotations
+    assert np.allclose(np.linalg.det(f0[:, :3, :3]), 1.0) and np.allclose(f0[:, :3, 3], seg0[:, 0])
+    pts = np.random.default_rng(0).uniform(-0.8, 0.8, (200000, 3))
+    p = pts[cat.frame_sdf(1, 0, 0)(torch.from_numpy(pts)).numpy() < -0.004]  # well inside at frame 0
+    k = nearest_parts(p, seg0)
+    if name == "quadruped":  # the body barely moves; judge the limbs, head and tail
+        p, k = p[k != names.index("body")], k[k != names.index("body")]
+    carried = _apply(ft[k] @ np.linalg.inv(f0[k]), p)
+    sdf_t = cat.frame_sdf(1, 0, t)
+    inside_carried = (sdf_t(torch.from_numpy(carried)).numpy() < 0).mean()
+    inside_unmoved = (sdf_t(torch.from_numpy(p)).numpy() < 0).mean()
+    assert len(p) > 500 and inside_carried > 0.96 and inside_carried - inside_unmoved > 0.1, (
+        inside_carried, inside_unmoved)

@@ -1,6 +1,7 @@
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -27,9 +28,13 @@ def test_ship_publishes_a_checkpoint_with_a_card_that_matches_its_weights(shippe
     numbers = json.loads((shipped / "toy.json").read_text())
     assert "python -m training.ship toy --preset test" in card
     assert markdown_table(numbers["evaluation"]) in card  # the table is the evaluation's, not typed
-    assert "| step | wall (min) | val IoU | source unchanged |" in card
+    assert "| run | step (all runs) | wall (min, all runs) | val IoU | source unchanged |" in card
     op = numbers["blob_sanity"]["opacity"]
     assert 0 <= op["min"] <= op["mean"] <= op["max"] <= 1 and op["blobs"] > 0
+    drift, agree = numbers["blob_sanity"]["anchor_drift"], numbers["blob_sanity"]["part_agreement"]
+    assert drift["anchor"] == "part" and drift["frames"] == 2 and drift["mean"] >= 0  # procedural: true parts
+    assert agree["identities"] == 5 and len(agree["parts"]) == op["blobs"] and 0 < agree["mean"] <= 1
+    assert "Part agreement across identities" in card and "ground-truth part" in card
     rigger = Rigger.load(shipped / "toy.safetensors")
     assert rigger.metadata["train_config"]["preset"] == "test"
     # The card cannot drift from the weights: evaluating again gives its numbers.
@@ -60,3 +65,43 @@ def test_demo_reposes_the_sample_into_an_animation(shipped, tmp_path):
     assert tuple(img.size) == (240 * len(demo.KEYFRAMES), 240)
     pixels = np.array(img.pixels[:]).reshape(240, -1, 4)
     assert pixels[..., :3].std() > 0.05  # something was rendered, not a blank strip
+
+
+class _GluedRigger:
+    """A stand-in rigger whose blobs sit on fixed points of the parts (``glued``) or stay at
+    their rest places (not glued), so blob sanity's answers are known."""
+
+    def __init__(self, frames, anchors, local, glued: bool):
+        self.frames, self.anchors, self.local, self.glued = frames, anchors, local, glued
+
+    def _blobs_at(self, mesh):
+        frame = next(f for f in self.frames if f.mesh is mesh)
+        from training.ship import _apply
+        return _apply(frame.parts.frames[self.anchors], self.local)
+
+    def rig(self, mesh):
+        rest = self._blobs_at(mesh)
+        return SimpleNamespace(opacity=lambda: np.full(len(rest), 0.5),
+                               rest_pose=lambda: SimpleNamespace(location=rest))
+
+    def pose_of(self, mesh, rig):
+        return SimpleNamespace(location=self._blobs_at(mesh) if self.glued else rig.rest_pose().location)
+
+
+def test_blob_sanity_measures_drift_from_the_parts_and_agreement_across_identities():
+    from training.evaluate import EvalSequence, procedural_frame
+    from training.ship import blob_sanity
+
+    frames = [procedural_frame("quadruped", 1, 0, t, mesh_res=48) for t in (0, 4, 8)]
+    names = frames[0].parts.names
+    anchors = np.array([names.index(n) for n in ("head", "tail", "front_left_shin", "hind_right_shin")])
+    local = np.array([[0.05, 0.0, 0.0], [0.03, 0.0, 0.0], [0.1, 0.0, 0.0], [0.1, 0.0, 0.0]])
+    seq = [EvalSequence("q", frames)]
+    glued = blob_sanity(_GluedRigger(frames, anchors, local, True), seq, identities=frames)
+    assert glued["anchor_drift"]["anchor"] == "part" and glued["anchor_drift"]["frames"] == 2
+    assert glued["anchor_drift"]["worst_blob"] < 1e-9  # carried with its part: no drift
+    assert glued["part_agreement"]["parts"] == ["head", "tail", "front_left_shin", "hind_right_shin"]
+    assert glued["part_agreement"]["mean"] == 1.0
+    still = blob_sanity(_GluedRigger(frames, anchors, local, False), seq)
+    assert still["anchor_drift"]["worst_blob"] > 0.02  # left behind while the legs swing
+    assert "part_agreement" not in still

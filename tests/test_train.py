@@ -1,9 +1,11 @@
 import json
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from training.train import TrainConfig, alpha_ns, build_config, main, parse_overrides, train
@@ -45,7 +47,7 @@ def test_overrides_and_config_files(tmp_path):
 def test_resume_gives_the_same_next_loss(tmp_path, cache):
     full = train(small(tmp_path / "a", cache), log=lambda *a: None)
     first = train(small(tmp_path / "b", cache), stop_after=6, log=lambda *a: None)
-    assert first["step"] == 6 and first["step_losses"] == full["step_losses"][:6]
+    assert len(full["step_losses"]) == 12 and first["step"] == 6 and first["step_losses"] == full["step_losses"][:6]
     resumed = train(small(tmp_path / "b", cache), log=lambda *a: None)
     assert resumed["step_losses"] == full["step_losses"][6:]
     assert resumed["weights_sha256"] == full["weights_sha256"]
@@ -70,3 +72,38 @@ def test_two_process_gloo_run_keeps_weights_identical(tmp_path, cache):
     digests = [(out / f"weights-rank{r}.sha256").read_text() for r in (0, 1)]
     assert digests[0] == digests[1]
     assert (out / "checkpoint.safetensors").exists()
+
+
+def test_warm_start_continues_a_finished_run_and_records_it(tmp_path, cache):
+    from canor_core import load_checkpoint
+    from training.ship import train_command, training_chain
+
+    first = train(small(tmp_path / "a", cache), log=lambda *a: None)
+    ckpt_a = tmp_path / "a" / "run" / "checkpoint.safetensors"
+    cfg_b = small(tmp_path / "b", cache, init_from=str(ckpt_a), lr=1e-3)
+    second = train(cfg_b, log=lambda *a: None)
+    fresh = train(small(tmp_path / "c", cache, lr=1e-3), log=lambda *a: None)
+    # It starts from the first run's weights: its first losses are those of a trained model.
+    assert np.mean(second["step_losses"][:3]) < np.mean(fresh["step_losses"][:3])
+    _, meta = load_checkpoint(tmp_path / "b" / "run" / "checkpoint.safetensors")
+    parent = meta["init_from"]
+    assert parent["weights_sha256"] == first["weights_sha256"] and parent["step"] == 12
+    assert parent["history"] == first["history"]  # the whole learning curve, for the card
+    chain = training_chain(meta, second["history"])
+    assert [r["train_config"]["out_dir"] for r in chain] == [str(tmp_path / "a" / "run"), cfg_b.out_dir]
+    command = train_command(chain[0]["train_config"])
+    assert command.startswith("python -m training.train --preset test") and "steps=12" in command
+    assert build_config("test", overrides=parse_overrides(shlex.split(command)[5:])) == small(tmp_path / "a", cache)
+    # Resuming the warm-started run resumes it; it does not start over from the parent.
+    again = train(cfg_b, log=lambda *a: None)
+    assert again["weights_sha256"] == second["weights_sha256"] and again["step_losses"] == []
+
+
+def test_warm_start_refuses_another_model_config(tmp_path, cache, capsys):
+    train(small(tmp_path / "a", cache), log=lambda *a: None)
+    ckpt = tmp_path / "a" / "run" / "checkpoint.safetensors"
+    with pytest.raises(ValueError, match="model config"):
+        train(small(tmp_path / "b", cache, init_from=str(ckpt), model={"dim": 48}), log=lambda *a: None)
+    assert main(["--preset", "test", f"out_dir={tmp_path / 'c'}", f"cache_dir={cache}",
+                 f"init_from={tmp_path / 'missing.safetensors'}"]) == 2
+    assert "missing.safetensors" in capsys.readouterr().err

@@ -39,9 +39,18 @@ METRICS = ("iou", "cd_l1", "cd_l2")
 
 
 @dataclass
+class FrameParts:
+    """Ground-truth parts of a procedural frame (``Category.frame_parts``), object space."""
+    names: list[str]
+    segments: np.ndarray  # (P, 2, 3)
+    frames: np.ndarray  # (P, 4, 4) rigid part frames
+
+
+@dataclass
 class EvalFrame:
     mesh: trimesh.Trimesh  # object space
     inside: Callable[[np.ndarray], np.ndarray]  # object-space points -> bool
+    parts: FrameParts | None = None  # procedural frames only
 
 
 @dataclass
@@ -60,13 +69,24 @@ def procedural_test_sequences(category: str, n_identities: int, sequences_per_id
         seq = max(range(n_seq), key=lambda s: cat.sequence_spec(identity, s).n_frames)
         n = cat.sequence_spec(identity, seq).n_frames
         n = min(n, max_frames) if max_frames else n
-        frames = []
-        for t in range(n):
-            sdf = cat.frame_sdf(identity, seq, t)
-            inside = lambda p, sdf=sdf: (sdf(torch.from_numpy(np.asarray(p, np.float64))) < 0).numpy()  # noqa: E731
-            frames.append(EvalFrame(sdf_frame_mesh(sdf, SampleSpec(mesh_res=mesh_res)), inside))
+        frames = [procedural_frame(category, identity, seq, t, mesh_res) for t in range(n)]
         out.append(EvalSequence(f"{category}/id{identity:03d}/seq{seq}", frames))
     return out
+
+
+def procedural_frame(category: str, identity: int, sequence: int, t: int, mesh_res: int = 128) -> EvalFrame:
+    """One procedural frame: its marching-cubes mesh, exact inside test and parts."""
+    cat = CATEGORIES[category]
+    sdf = cat.frame_sdf(identity, sequence, t)
+    inside = lambda p: (sdf(torch.from_numpy(np.asarray(p, np.float64))) < 0).numpy()  # noqa: E731
+    return EvalFrame(sdf_frame_mesh(sdf, SampleSpec(mesh_res=mesh_res)), inside,
+                     FrameParts(*cat.frame_parts(identity, sequence, t)))
+
+
+def procedural_identity_frames(category: str, n_identities: int, mesh_res: int = 96) -> list[EvalFrame]:
+    """The first frame of every identity's first sequence (all splits): one pose, many
+    identities, for checking that a blob sits on the same part of each."""
+    return [procedural_frame(category, i, 0, 0, mesh_res) for i in range(n_identities)]
 
 
 def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max_frames: int | None = None,

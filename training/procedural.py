@@ -41,6 +41,17 @@ def _vec(*v) -> torch.Tensor:
     return torch.tensor(v, dtype=torch.float64)
 
 
+def part_frame(a: np.ndarray, b: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """A rigid frame (4, 4) at a with x along a -> b, z along (a -> b) x ref, y = z x x."""
+    x = (b - a) / np.linalg.norm(b - a)
+    z = np.cross(x, ref)
+    z /= np.linalg.norm(z)
+    frame = np.eye(4)
+    frame[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    frame[:3, 3] = a
+    return frame
+
+
 @dataclass(frozen=True)
 class SequenceSpec:
     identity: int
@@ -74,6 +85,21 @@ class Category:
 
     def sdf(self, p: torch.Tensor, ident: dict, pose: dict) -> torch.Tensor:
         raise NotImplementedError
+
+    def parts(self, ident: dict, pose: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """The shape's parts as segments: name -> (start a, end b, reference axis). A part's
+        frame (``part_frame``) has its x axis along a -> b and its z axis normal to the axis
+        and the reference; the part moves rigidly with that frame (per segment, for bending
+        bodies). Ground truth for blob sanity: where a blob sits on its part."""
+        raise NotImplementedError
+
+    def frame_parts(self, identity: int, sequence: int, t: int) -> tuple[list[str], np.ndarray, np.ndarray]:
+        """One frame's parts: names, segments (P, 2, 3) and frames (P, 4, 4), object space."""
+        ident = self.identity_params(identity)
+        parts = self.parts(ident, self.pose_params(self.sequence_params(identity, sequence), t))
+        segments = np.stack([torch.stack([a, b]).numpy() for a, b, _ in parts.values()])
+        frames = np.stack([part_frame(a.numpy(), b.numpy(), ref.numpy()) for a, b, ref in parts.values()])
+        return list(parts), segments, frames
 
     def sequence_spec(self, identity: int, sequence: int) -> SequenceSpec:
         lo, hi = self.frame_range
@@ -129,32 +155,43 @@ class Quadruped(Category):
         return {"hips": hips, "knees": knees, "nod": seq["nod"] * math.sin(slow),
                 "wag": seq["wag"] * math.sin(2.3 * slow), "bob": 0.01 * math.sin(2 * phase)}
 
-    def sdf(self, p: torch.Tensor, ident: dict, pose: dict) -> torch.Tensor:
+    def capsules(self, ident: dict, pose: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor, float]]:
+        """name -> (a, b, radius) of each capsule, in the order the SDF blends them."""
         L, R = ident["body_len"], ident["body_r"]
         z0 = ident["leg_len"] + pose["bob"]  # body height: feet near z = 0 at rest
         front, back = _vec(L / 2, 0, z0), _vec(-L / 2, 0, z0)
-        parts = [capsule_sdf(p, back, front, R)]
+        caps = {"body": (back, front, R)}
         w, thigh = ident["width"], ident["leg_len"] * ident["knee"]
         shin = ident["leg_len"] - thigh
+        legs = ("front_left", "front_right", "hind_left", "hind_right")
         for i, (x, y) in enumerate([(L / 2, w), (L / 2, -w), (-L / 2, w), (-L / 2, -w)]):
             hip = _vec(x * 0.85, y, z0 - 0.3 * R)
             a = pose["hips"][i]
             knee = hip + thigh * _vec(math.sin(a), 0, -math.cos(a))
             b = a - pose["knees"][i] * (1 if i < 2 else -1)  # front knees bend back, hind forward
             foot = knee + shin * _vec(math.sin(b), 0, -math.cos(b))
-            parts += [capsule_sdf(p, hip, knee, ident["leg_r"] * 1.15), capsule_sdf(p, knee, foot, ident["leg_r"])]
+            caps[f"{legs[i]}_thigh"] = (hip, knee, ident["leg_r"] * 1.15)
+            caps[f"{legs[i]}_shin"] = (knee, foot, ident["leg_r"])
         na = ident["neck_angle"] + pose["nod"] * 0.5
         neck_base = front + _vec(0.3 * R, 0, 0.2 * R)
         neck_top = neck_base + ident["neck_len"] * _vec(math.cos(na), 0, math.sin(na))
         ha = pose["nod"] - 0.2
         head_tip = neck_top + ident["head_len"] * _vec(math.cos(ha), 0, math.sin(ha))
-        parts += [capsule_sdf(p, neck_base, neck_top, ident["neck_r"]),
-                  capsule_sdf(p, neck_top, head_tip, ident["head_r"])]
+        caps["neck"] = (neck_base, neck_top, ident["neck_r"])
+        caps["head"] = (neck_top, head_tip, ident["head_r"])
         tail_base = back - _vec(0.6 * R, 0, -0.3 * R)
         wag = pose["wag"]
         tail_tip = tail_base + ident["tail_len"] * _vec(-math.cos(wag) * 0.8, math.sin(wag) * 0.8, 0.6)
-        parts.append(capsule_sdf(p, tail_base, tail_tip, ident["tail_r"]))
+        caps["tail"] = (tail_base, tail_tip, ident["tail_r"])
+        return caps
+
+    def sdf(self, p: torch.Tensor, ident: dict, pose: dict) -> torch.Tensor:
+        parts = [capsule_sdf(p, a, b, r) for a, b, r in self.capsules(ident, pose).values()]
         return smooth_union(torch.stack(parts, dim=-1), 0.025)
+
+    def parts(self, ident: dict, pose: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        # Every joint turns about y but the tail's, which swings sideways too: y stays off its axis.
+        return {name: (a, b, _vec(0, 1, 0)) for name, (a, b, _) in self.capsules(ident, pose).items()}
 
 
 class Fish(Category):
@@ -193,6 +230,21 @@ class Fish(Category):
         profile = torch.where(s < h, torch.sqrt((s / h).clamp(0.05, 1.0)), 1 - 0.85 * ((s - h) / (1 - h)) ** 1.2)
         return spine, ident["girth"] * profile
 
+    def fins(self, ident: dict, spine: torch.Tensor) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+        mid = spine[self.n_spine // 3]
+        fin_top = mid + _vec(-0.08, 0, ident["girth"] + ident["fin_h"])
+        tail = spine[-1]
+        return {"dorsal_fin": (mid + _vec(0.05, 0, 0.5 * ident["girth"]), fin_top),
+                "tail_fin_top": (tail, tail + _vec(-0.06, 0, ident["tail_h"])),
+                "tail_fin_bottom": (tail, tail + _vec(-0.06, 0, -ident["tail_h"]))}
+
+    def parts(self, ident: dict, pose: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        spine, _ = self.spine(ident, pose)
+        parts = {f"spine_{i:02d}": (spine[i], spine[i + 1], _vec(0, 0, 1)) for i in range(self.n_spine - 1)}
+        # The fins stand in the xz plane and move with the spine point they sit on, unturned.
+        parts.update({name: (a, b, _vec(0, 1, 0)) for name, (a, b) in self.fins(ident, spine).items()})
+        return parts
+
     def sdf(self, p: torch.Tensor, ident: dict, pose: dict) -> torch.Tensor:
         spine, radii = self.spine(ident, pose)
         parts = []
@@ -203,13 +255,9 @@ class Fish(Category):
             d = p - (a + b) / 2
             d = torch.stack([d[..., 0], d[..., 1] / ident["flat"], d[..., 2]], dim=-1) + (a + b) / 2
             parts.append(capsule_sdf(d, a, b, ra))
-        mid = spine[self.n_spine // 3]
-        fin_top = mid + _vec(-0.08, 0, ident["girth"] + ident["fin_h"])
-        parts.append(capsule_sdf(p, mid + _vec(0.05, 0, 0.5 * ident["girth"]), fin_top, 0.012))
-        tail = spine[-1]
-        for dz in (1.0, -1.0):
-            tip = tail + _vec(-0.06, 0, dz * ident["tail_h"])
-            parts.append(capsule_sdf(p, tail, tip, 0.015))
+        fins = self.fins(ident, spine)
+        parts.append(capsule_sdf(p, *fins["dorsal_fin"], 0.012))
+        parts += [capsule_sdf(p, *fins[name], 0.015) for name in ("tail_fin_top", "tail_fin_bottom")]
         return smooth_union(torch.stack(parts, dim=-1), 0.02)
 
 
@@ -250,6 +298,16 @@ class Laptop(Category):
         # A hinge barrel joins lid and base at every angle, as on a real laptop.
         barrel = capsule_sdf(p, hinge + _vec(-0.4 * W, 0, 0), hinge + _vec(0.4 * W, 0, 0), 0.6 * hl + 0.004)
         return torch.minimum(torch.minimum(base, lid), barrel)
+
+    def parts(self, ident: dict, pose: dict) -> dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        """Base and lid as their mid-lines from the hinge side out (the lid turns about x)."""
+        D, hb, hl = ident["depth"], ident["base_h"], ident["lid_h"]
+        hinge = _vec(0, -D / 2, hb)
+        lid_dir = _rot_x(pose["angle"]) @ _vec(0, 1, 0)
+        lid_up = _rot_x(pose["angle"]) @ _vec(0, 0, hl / 2)
+        x = _vec(1, 0, 0)
+        return {"base": (_vec(0, -D / 2, hb / 2), _vec(0, D / 2, hb / 2), x),
+                "lid": (hinge + lid_up, hinge + lid_up + D * ident["lid_depth"] * lid_dir, x)}
 
 
 CATEGORIES: dict[str, Category] = {c.name: c for c in (Quadruped(), Fish(), Laptop())}

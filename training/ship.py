@@ -33,42 +33,65 @@ import numpy as np
 import torch
 
 from canor_core import Rigger
+from canor_core.errors import CanorError
 from canor_core.inference import MODELS_DIR, Normalization
 
-from .evaluate import EvalSequence, evaluate, markdown_table, run_test_sequences
+from .evaluate import EvalFrame, EvalSequence, evaluate, markdown_table, procedural_identity_frames, run_test_sequences
 from .train import TRAIN_PRESETS, TrainConfig, build_config, parse_overrides, train
 
 
-def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | None = None) -> dict:
+def nearest_parts(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Index of the part segment nearest each point. Shapes: points (K, 3), segments (P, 2, 3) -> (K,)"""
+    a, ab = segments[:, 0], segments[:, 1] - segments[:, 0]  # (P, 3)
+    t = np.clip(np.einsum("kpi,pi->kp", points[:, None] - a[None], ab) / (ab * ab).sum(-1), 0.0, 1.0)  # (K, P)
+    closest = a[None] + t[..., None] * ab[None]  # (K, P, 3)
+    return np.linalg.norm(points[:, None] - closest, axis=-1).argmin(1)
+
+
+def _apply(frames: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Rigid frames (K, 4, 4) applied to points (K, 3)."""
+    return np.einsum("kij,kj->ki", frames[:, :3, :3], points) + frames[:, :3, 3]
+
+
+def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | None = None,
+                identities: list[EvalFrame] | None = None) -> dict:
     """Are the blobs used, and does each follow one part across poses and identities?
 
     * opacity: over the test sources' rigs, the share of blobs that are neither off
       (o < 0.05) nor saturated (o > 0.95), and the spread of o;
-    * anchor drift (sequences whose frames share the source's vertices, e.g. skinned clips):
-      each blob is anchored to the source vertex nearest its center; over the targets, how
-      far the blob's regressed center moves away from that vertex's offset at the source,
-      in units of the source's bounding-box side (0 = glued to its part).
+    * anchor drift, across poses: each blob is anchored at the source to what it sits on and
+      carried with it to each target; how far the blob's regressed center lands from there,
+      in units of the source's bounding-box side (0 = glued to its part). The anchor is the
+      nearest ground-truth part's rigid frame for procedural frames (``EvalFrame.parts``),
+      else the nearest source vertex, for sequences whose frames share the source's vertices
+      (skinned clips);
+    * part agreement, across identities (``identities``: one frame per identity with parts):
+      for each blob the share of identities where it sits on its most common part.
     """
     opacity, drift = [], []
     for seq in sequences:
-        source = seq.frames[0].mesh
-        norm = Normalization.of_points(np.asarray(source.vertices))
-        rig = rigger.rig(source)
+        source = seq.frames[0]
+        norm = Normalization.of_points(np.asarray(source.mesh.vertices))
+        rig = rigger.rig(source.mesh)
         opacity.append(rig.opacity())
+        by_parts = source.parts is not None
         targets = [t for t in range(1, len(seq.frames))  # frames of one skinned mesh (not marching cubes)
-                   if np.array_equal(seq.frames[t].mesh.faces, source.faces)]
+                   if by_parts or np.array_equal(seq.frames[t].mesh.faces, source.mesh.faces)]
         if max_targets and len(targets) > max_targets:
             targets = [targets[i] for i in np.linspace(0, len(targets) - 1, max_targets).round().astype(int)]
-        if not targets:
-            continue
-        v0 = norm.to_normalized(source.vertices)
-        x0 = norm.to_normalized(rig.rest_pose().location)  # (K, 3)
-        anchor = np.linalg.norm(v0[None] - x0[:, None], axis=-1).argmin(1)  # (K,) nearest vertex per blob
-        offset = x0 - v0[anchor]
+        x0 = rig.rest_pose().location  # (K, 3) object space
+        if by_parts:
+            anchor = nearest_parts(x0, source.parts.segments)
+            local = _apply(np.linalg.inv(source.parts.frames[anchor]), x0)  # blob centers in their parts' frames
+        else:
+            anchor = np.linalg.norm(source.mesh.vertices[None] - x0[:, None], axis=-1).argmin(1)
+            offset = x0 - source.mesh.vertices[anchor]
         for t in targets:
-            vt = norm.to_normalized(seq.frames[t].mesh.vertices)
-            xt = norm.to_normalized(rigger.pose_of(seq.frames[t].mesh, rig).location)
-            drift.append(np.linalg.norm(xt - vt[anchor] - offset, axis=1))  # (K,)
+            frame = seq.frames[t]
+            carried = (_apply(frame.parts.frames[anchor], local) if by_parts
+                       else frame.mesh.vertices[anchor] + offset)
+            xt = rigger.pose_of(frame.mesh, rig).location
+            drift.append(np.linalg.norm(norm.to_normalized(xt) - norm.to_normalized(carried), axis=1))  # (K,)
     o = np.concatenate(opacity)
     out = {"opacity": {"mean": float(o.mean()), "min": float(o.min()), "max": float(o.max()),
                        "share_used": float(((o > 0.05) & (o < 0.95)).mean()), "blobs": int(o.size)}}
@@ -76,17 +99,53 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
         d = np.stack(drift)  # (frames, K)
         per_blob = d.mean(0)
         out["anchor_drift"] = {"mean": float(d.mean()), "median_blob": float(np.median(per_blob)),
-                               "worst_blob": float(per_blob.max()), "frames": int(d.shape[0])}
+                               "worst_blob": float(per_blob.max()), "frames": int(d.shape[0]),
+                               "anchor": "part" if sequences[0].frames[0].parts is not None else "vertex"}
+    if identities:
+        names = identities[0].parts.names
+        anchors = np.stack([nearest_parts(rigger.rig(f.mesh).rest_pose().location, f.parts.segments)
+                            for f in identities])  # (identities, K)
+        modes = [np.bincount(col, minlength=len(names)).argmax() for col in anchors.T]
+        share = (anchors == np.array(modes)[None]).mean(0)  # (K,)
+        out["part_agreement"] = {"identities": len(identities), "mean": float(share.mean()),
+                                 "min_blob": float(share.min()), "parts": [names[m] for m in modes],
+                                 "per_blob": [round(float(x), 3) for x in share]}
     return out
 
 
-def _learning_curve(history: list[dict]) -> str:
-    rows, wall = [], 0.0
-    for h in history:
-        wall += h.get("wall_s", 0.0)
-        if "val_iou" in h:
-            rows.append(f"| {h['step']} | {wall / 60:.1f} | {h['val_iou']:.4f} | {h['val_iou_unchanged']:.4f} |")
-    return "| step | wall (min) | val IoU | source unchanged |\n|---|---|---|---|\n" + "\n".join(rows)
+def training_chain(meta: dict, history: list[dict]) -> list[dict]:
+    """The runs that made a checkpoint, oldest first: its warm starts (``init_from``, nested)
+    then the run itself. Each: {"train_config", "history", "step", "hardware", "weights_sha256"}."""
+    runs, parent = [], meta.get("init_from")
+    while parent:
+        runs.insert(0, parent)
+        parent = parent.get("init_from")
+    return runs + [{"train_config": meta["train_config"], "history": history, "step": meta.get("step"),
+                    "hardware": meta.get("hardware")}]
+
+
+def train_command(train_config: dict) -> str:
+    """The ``python -m training.train`` command that runs a config: its preset plus every
+    field that differs from the preset's value."""
+    preset = train_config.get("preset", "tiny")
+    defaults = build_config(preset).to_dict()
+    args = [f"{k}={json.dumps(v, separators=(',', ':')) if not isinstance(v, str) else v}"
+            for k, v in train_config.items() if k not in ("preset",) and defaults.get(k) != v
+            and not (isinstance(v, list) and tuple(v) == defaults.get(k))]
+    return "python -m training.train " + shlex.join(["--preset", preset, *args])
+
+
+def _learning_curve(chain: list[dict]) -> str:
+    rows, wall, offset = [], 0.0, 0
+    for run, record in enumerate(chain, 1):
+        for h in record["history"]:
+            wall += h.get("wall_s", 0.0)
+            if "val_iou" in h:
+                rows.append(f"| {run} | {offset + h['step']} | {wall / 60:.1f} | {h['val_iou']:.4f} "
+                            f"| {h['val_iou_unchanged']:.4f} |")
+        offset += record["train_config"]["steps"]
+    return ("| run | step (all runs) | wall (min, all runs) | val IoU | source unchanged |\n|---|---|---|---|---|\n"
+            + "\n".join(rows))
 
 
 def hardware() -> str:
@@ -109,9 +168,34 @@ def write_card(path: Path, name: str, command: str, meta: dict, history: list[di
               f"seeded generators (identity i is seeded by crc32 of the category and i; split by identity)")
     op = sanity["opacity"]
     drift = sanity.get("anchor_drift")
-    drift_line = (f"* Anchor drift over {drift['frames']} test frames: mean {drift['mean']:.4f}, median blob "
-                  f"{drift['median_blob']:.4f}, worst blob {drift['worst_blob']:.4f} (bounding-box sides)."
+    anchored_to = ("its nearest ground-truth part, carried rigidly with the part's frame"
+                   if drift and drift.get("anchor") == "part" else "its nearest source vertex")
+    drift_line = (f"* Anchor drift across poses over {drift['frames']} test frames (each blob anchored at the source "
+                  f"to {anchored_to}; distance from the regressed center, bounding-box sides): mean "
+                  f"{drift['mean']:.4f}, median blob {drift['median_blob']:.4f}, worst blob {drift['worst_blob']:.4f}."
                   if drift else "* Anchor drift: not measured (the test frames do not share the source's vertices).")
+    agree = sanity.get("part_agreement")
+    if agree:
+        drift_line += (f"\n* Part agreement across identities (first frame of each of {agree['identities']} "
+                       f"identities, all splits): a blob sits on its most common part in {100 * agree['mean']:.0f}% "
+                       f"of identities on average (least consistent blob {100 * agree['min_blob']:.0f}%). "
+                       "Parts by blob: "
+                       + ", ".join(f"{k} {part}" for k, part in enumerate(agree["parts"])) + ".")
+    chain = training_chain(meta, history)
+    total_steps = sum(r["train_config"]["steps"] for r in chain)
+    warm = ""
+    if len(chain) > 1:
+        steps = " + ".join(str(r["train_config"]["steps"]) for r in chain)
+        earlier = "\n".join(f"{train_command(r['train_config'])}  # run {i}: {r['train_config']['steps']} steps"
+                             f"{', weights ' + r['weights_sha256'][:12] if r.get('weights_sha256') else ''}"
+                             for i, r in enumerate(chain[:-1], 1))
+        warm = f"""
+It continues earlier runs (warm start, `init_from`; {steps} steps in all). They were made by:
+
+```bash
+{earlier}
+```
+"""
     text = f"""# CANOR model card: `{name}`
 
 Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list).
@@ -121,16 +205,16 @@ Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list)
 ```bash
 {command}
 ```
-
+{warm}
 * Training config (`training.train.TrainConfig`): `{json.dumps(cfg)}`
-* Model (`canor_core.CanorConfig`): `{model_cfg}`, {meta['parameters']} parameters, {cfg['steps']} steps.
+* Model (`canor_core.CanorConfig`): `{model_cfg}`, {meta['parameters']} parameters, {total_steps} steps.
 * Data: {source}.
 {split_lines}
 * Training time: {train_minutes:.1f} min on {hardware}.
 
 ## Learning curve (validation gauge, `training.train.validate`)
 
-{_learning_curve(history)}
+{_learning_curve(chain)}
 
 ## Evaluation on the held-out test split (`training.evaluate`, the paper's protocol)
 
@@ -158,9 +242,11 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     rigger = Rigger.load(ckpt)
     sequences = run_test_sequences(cfg.to_dict(), log=log)
     result = evaluate(rigger, sequences, max_targets=max_targets, resolution=resolution, log=log)
-    sanity = blob_sanity(rigger, sequences, max_targets)
+    identities = None if cfg.data_dir else procedural_identity_frames(cfg.category, cfg.n_identities)
+    sanity = blob_sanity(rigger, sequences, max_targets, identities)
     history = summary["history"]
-    train_minutes = sum(h.get("wall_s", 0.0) for h in history) / 60
+    train_minutes = sum(h.get("wall_s", 0.0) for run in training_chain(rigger.metadata, history)
+                        for h in run["history"]) / 60
     models_dir.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(ckpt, models_dir / f"{name}.safetensors")
     # A sample the model never saw for demos and the add-on's users: the first test source,
@@ -209,7 +295,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     command = "python -m training.ship " + shlex.join(argv)
-    ship(args.name, cfg, command, Path(args.models_dir), args.max_targets, args.resolution)
+    try:
+        ship(args.name, cfg, command, Path(args.models_dir), args.max_targets, args.resolution)
+    except CanorError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

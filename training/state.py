@@ -36,16 +36,21 @@ def save_train_state(path: Path, optimizer: torch.optim.Optimizer, extra: dict[s
     atomic_write_bytes(Path(path), save_safetensors(tensors, metadata={KEY: json.dumps(doc)}))
 
 
-def load_train_state(path: Path, optimizer: torch.optim.Optimizer) -> dict[str, Any]:
-    """Restore the optimizer and torch RNG in place; returns the ``extra`` saved with them."""
+def read_train_state(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """A training state file's tensors and JSON document, read without restoring anything."""
     path = Path(path)
     try:
         data = path.read_bytes()
         tensors = load_safetensors(data)
         header = json.loads(data[8:8 + int.from_bytes(data[:8], "little")])
-        doc = json.loads(header["__metadata__"][KEY])
+        return tensors, json.loads(header["__metadata__"][KEY])
     except (OSError, SafetensorError, ValueError, KeyError, TypeError) as exc:
         raise CheckpointError(f"{path}: not a readable training state ({exc})") from None
+
+
+def load_train_state(path: Path, optimizer: torch.optim.Optimizer) -> dict[str, Any]:
+    """Restore the optimizer and torch RNG in place; returns the ``extra`` saved with them."""
+    tensors, doc = read_train_state(path)
     state: dict[int, dict[str, Any]] = {}
     for name, tensor in tensors.items():
         if name.startswith("opt."):

@@ -29,10 +29,11 @@ import torch
 import torch.distributed as dist
 
 from canor_core import PRESETS, CanorConfig, CanorModel, load_checkpoint, save_checkpoint
+from canor_core.errors import CanorError, ConfigError
 
 from .data import CategoryData, PairSampler, load_mesh_category, load_procedural
 from .losses import canor_loss
-from .state import load_train_state, save_train_state
+from .state import load_train_state, read_train_state, save_train_state
 
 
 @dataclass
@@ -71,6 +72,10 @@ class TrainConfig:
     device: str = "cpu"  # "cuda" under torchrun uses cuda:LOCAL_RANK
     bf16: bool = False  # bf16 autocast (GPU)
     threads: int | None = None  # torch CPU threads (default: torch's choice)
+    # Warm start: a checkpoint (path or bundled model name) of the same model config whose
+    # weights a fresh run starts from, with a new optimizer and schedule (fine-tuning, or
+    # training on past a finished run). Ignored when out_dir already holds this run.
+    init_from: str | None = None
 
     def model_config(self) -> CanorConfig:
         if self.preset not in PRESETS:
@@ -187,6 +192,29 @@ def weights_digest(model: torch.nn.Module) -> str:
 
 
 @torch.no_grad()
+def warm_start_record(init_from: str, model_cfg: CanorConfig) -> dict[str, Any]:
+    """Load a warm-start checkpoint and describe it for the new run's metadata: what it was
+    (weights digest, steps, training config, learning curve, hardware, its own warm start),
+    so a model card can show the whole chain. -> that record plus its "state_dict"."""
+    from canor_core.inference import resolve_model
+
+    path = resolve_model(init_from)
+    saved, meta = load_checkpoint(path)
+    if saved.cfg != model_cfg:
+        raise ConfigError(f"init_from={init_from}: its model config {saved.cfg.to_dict()} differs from this run's "
+                         f"{model_cfg.to_dict()}; set the same preset and model overrides")
+    history = meta.get("history", [])
+    state_path = Path(path).with_name("train_state.safetensors")
+    if state_path.exists():  # checkpoints of older runs kept only the last entry; the run folder has it all
+        history = read_train_state(state_path)[1]["extra"]["history"]
+    record = {"checkpoint": str(init_from), "weights_sha256": weights_digest(saved), "step": meta.get("step"),
+              "category": meta.get("category"), "train_config": meta.get("train_config"),
+              "hardware": meta.get("hardware"), "history": history, "state_dict": saved.state_dict()}
+    if "init_from" in meta:
+        record["init_from"] = meta["init_from"]
+    return record
+
+
 def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) -> dict[str, float]:
     """The evaluation protocol on the validation sequences' pools: frame 0 is the source,
     later frames the targets; volumetric IoU at the sequence's uniform points in the
@@ -242,6 +270,9 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     model_cfg = cfg.model_config()
     torch.manual_seed(cfg.seed)
 
+    parent = warm_start_record(cfg.init_from, model_cfg) if cfg.init_from else None
+    parent_weights = parent.pop("state_dict") if parent else None
+
     data = None
     for turn in ((0,), tuple(range(1, env.world))):  # rank 0 fills the cache, then the others read it
         if env.rank in turn:
@@ -260,7 +291,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     if ckpt_path.exists() and state_path.exists():
         saved, meta = load_checkpoint(ckpt_path, env.device)
         if meta.get("train_config", {}).get("steps") != cfg.steps or saved.cfg != model_cfg:
-            raise ValueError(f"{out} holds a run with another config; use a new out_dir to start afresh")
+            raise ConfigError(f"{out} holds a run with another config; use a new out_dir to start afresh")
         model.load_state_dict(saved.state_dict())
         extra = load_train_state(state_path, opt)
         sched.load_state_dict(extra["scheduler"])
@@ -268,6 +299,10 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         sampler.set_state(samplers[env.rank] if env.rank < len(samplers) else samplers[0])
         step, history = extra["step"], extra["history"]
         say(f"[train] resumed from {ckpt_path} at step {step}")
+    elif parent is not None:
+        model.load_state_dict(parent_weights)
+        say(f"[train] warm start from {cfg.init_from} ({parent['step']} steps, "
+            f"weights {parent['weights_sha256'][:12]})")
     net = torch.nn.parallel.DistributedDataParallel(model) if env.enabled else model
     say(f"[train] {data.category}: {model.num_parameters():,} parameters, {cfg.steps} steps, batch {cfg.batch_size}"
         f" x {env.world} process(es), device {env.device}")
@@ -281,7 +316,9 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         if not env.main:
             return
         meta = {"category": data.category, "train_config": cfg.to_dict(), "step": step_done, "hardware": hardware,
-                "data": data.summary(), "history": history[-1:] if history else []}
+                "data": data.summary(), "history": history}
+        if parent is not None:
+            meta["init_from"] = parent
         save_checkpoint(ckpt_path, model, meta)
         save_train_state(state_path, opt, {"step": step_done, "scheduler": sched.state_dict(),
                                            "samplers": states, "history": history})
@@ -315,7 +352,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
                 f"vox {mean['vox']:.4f}) α_ns {alpha_ns(step - 1, cfg):.2f} lr {lr:.2e} "
                 f"{rate:.2f} it/s ETA {eta / 60:.1f} min")
             history.append({"step": step, "wall_s": round(dt, 3), **{k: round(v, 6) for k, v in mean.items()}})
-            t0, last_log, losses, step_losses = time.perf_counter(), step, [], []
+            t0, last_log, losses = time.perf_counter(), step, []
         if env.main and (step % cfg.eval_every == 0 or step == cfg.steps):
             metrics = validate(model, data, cfg, env.device)
             say(f"[val] step {step} IoU {metrics['val_iou']:.4f} (source unchanged "
@@ -355,7 +392,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, OSError, tomllib.TOMLDecodeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    train(cfg)
+    try:
+        train(cfg)
+    except CanorError as exc:  # a bad init_from, out_dir or data folder: one line, no traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
