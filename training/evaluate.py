@@ -32,7 +32,7 @@ from canor_core.inference import Normalization, surface_samples
 from .data import SampleSpec, sdf_frame_mesh
 from .geometry import winding_inside
 from .metrics import CHAMFER_POINTS, IOU_POINTS, chamfer, iou_points, volumetric_iou
-from .procedural import CATEGORIES, split_identities
+from .procedural import CATEGORIES, split_identities, test_sequences
 
 METHODS = ("canor", "source_unchanged", "blob_skinning")
 METRICS = ("iou", "cd_l1", "cd_l2")
@@ -61,12 +61,11 @@ class EvalSequence:
 
 def procedural_test_sequences(category: str, n_identities: int, sequences_per_identity: int | None = None,
                               max_frames: int | None = None, mesh_res: int = 128) -> list[EvalSequence]:
-    """The test split of a procedural category: the longest sequence of each test identity."""
+    """The test split of a procedural category: the five longest sequences of the held-out
+    test identities (``procedural.test_sequences``)."""
     cat = CATEGORIES[category]
-    n_seq = sequences_per_identity or cat.n_sequences
     out = []
-    for identity in split_identities(n_identities)["test"]:
-        seq = max(range(n_seq), key=lambda s: cat.sequence_spec(identity, s).n_frames)
+    for identity, seq in test_sequences(category, split_identities(n_identities)["test"], sequences_per_identity):
         n = cat.sequence_spec(identity, seq).n_frames
         n = min(n, max_frames) if max_frames else n
         frames = [procedural_frame(category, identity, seq, t, mesh_res) for t in range(n)]

@@ -322,3 +322,14 @@ def split_identities(n_identities: int, val_fraction: float = 0.1, test_fraction
         raise ValueError(f"{n_identities} identities cannot make train, validation and test splits")
     ids = list(range(n_identities))
     return {"train": ids[:-(n_val + n_test)], "val": ids[-(n_val + n_test):-n_test], "test": ids[-n_test:]}
+
+
+def test_sequences(category: str, test_ids: list[int], n_sequences: int | None = None,
+                   count: int = 5) -> list[tuple[int, int]]:
+    """The test split's sequences: the ``count`` longest (paper: the five longest) among
+    all sequences of the held-out test identities, as (identity, sequence), in order."""
+    cat = CATEGORIES[category]
+    n_seq = n_sequences or cat.n_sequences
+    pairs = [(i, s) for i in test_ids for s in range(n_seq)]
+    longest = sorted(pairs, key=lambda p: -cat.sequence_spec(*p).n_frames)[:count]  # stable: ties keep order
+    return sorted(longest)

@@ -254,6 +254,11 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     unseen = [s for s in sequences if s.name.split("/")[0] in set(cfg.test_identities)]
     (unseen or sequences)[0].frames[0].mesh.export(models_dir / f"{name}.sample.ply")
     meta = dict(rigger.metadata)
+    # The test split as evaluated now (a run trained before the split's definition changed
+    # recorded another; test identities are held out whole, so its training is unaffected).
+    test_split = {"sequences": len(sequences), "frames": sum(len(s.frames) for s in sequences),
+                  "names": [s.name for s in sequences]}
+    meta["data"] = {**meta["data"], "test": test_split}
     meta["parameters"] = f"{rigger.model.num_parameters():,}"
     meta["model_config"] = rigger.cfg.to_dict()
     numbers = {"name": name, "command": command, "evaluation": result, "blob_sanity": sanity,
