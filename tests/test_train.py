@@ -94,9 +94,11 @@ def test_warm_start_continues_a_finished_run_and_records_it(tmp_path, cache):
     command = train_command(chain[0]["train_config"])
     assert command.startswith("python -m training.train --preset test") and "steps=12" in command
     assert build_config("test", overrides=parse_overrides(shlex.split(command)[5:])) == small(tmp_path / "a", cache)
-    # Resuming the warm-started run resumes it; it does not start over from the parent.
+    # Resuming the warm-started run resumes it (even with the parent gone); it does not start over.
+    ckpt_a.unlink()
     again = train(cfg_b, log=lambda *a: None)
     assert again["weights_sha256"] == second["weights_sha256"] and again["step_losses"] == []
+    assert load_checkpoint(tmp_path / "b" / "run" / "checkpoint.safetensors")[1]["init_from"] == parent
 
 
 def test_warm_start_refuses_another_model_config(tmp_path, cache, capsys):

@@ -270,7 +270,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     model_cfg = cfg.model_config()
     torch.manual_seed(cfg.seed)
 
-    parent = warm_start_record(cfg.init_from, model_cfg) if cfg.init_from else None
+    resuming = ckpt_path.exists() and state_path.exists()
+    parent = warm_start_record(cfg.init_from, model_cfg) if cfg.init_from and not resuming else None
     parent_weights = parent.pop("state_dict") if parent else None
 
     data = None
@@ -288,8 +289,9 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     sampler = PairSampler(data.splits["train"], model_cfg.n_points, cfg.n_queries, seed=cfg.seed + 1000 * env.rank)
     history: list[dict] = []
     step = 0
-    if ckpt_path.exists() and state_path.exists():
+    if resuming:
         saved, meta = load_checkpoint(ckpt_path, env.device)
+        parent = meta.get("init_from")  # the warm start it made, even if that file is gone since
         if meta.get("train_config", {}).get("steps") != cfg.steps or saved.cfg != model_cfg:
             raise ConfigError(f"{out} holds a run with another config; use a new out_dir to start afresh")
         model.load_state_dict(saved.state_dict())
