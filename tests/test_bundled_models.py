@@ -39,14 +39,17 @@ def test_bundled_model_card_matches_its_weights(name):
                 assert np.isclose(metrics[key], on_card[seq][method][key], rtol=0.02, atol=2e-3), (seq, method, key)
 
 
-def test_fish_model_reposes_a_test_shape_closer_than_leaving_it_unchanged():
-    """The shipped fish re-poses its held-out test source toward a later frame of the same
-    fish: closer (volumetric IoU) to that frame than the source left as it is."""
+@pytest.mark.parametrize("name", ["fish", "quadruped"])
+def test_model_reposes_a_test_shape_closer_than_leaving_it_unchanged(name):
+    """A shipped model re-poses the source of its first held-out test sequence (the fish
+    swimming, the quadruped walking) toward a later frame of the same identity: closer
+    (volumetric IoU) to that frame than the source left as it is. (Not yet on idle clips,
+    where the motion is smaller than the decoder's reconstruction error: see the cards.)"""
     from canor_core.inference import Normalization
     from training.evaluate import run_test_sequences
     from training.metrics import iou_points
 
-    rigger = canor_core.load("fish")
+    rigger = canor_core.load(name)
     seq = run_test_sequences(rigger.metadata["train_config"])[0]
     source, target = seq.frames[0], seq.frames[-1]
     norm = Normalization.of_points(np.asarray(source.mesh.vertices))
@@ -58,4 +61,4 @@ def test_fish_model_reposes_a_test_shape_closer_than_leaving_it_unchanged():
     def iou(a, b):
         return (a & b).sum() / (a | b).sum()
 
-    assert iou(reposed, truth) > iou(unchanged, truth) + 0.05
+    assert iou(reposed, truth) > iou(unchanged, truth) + 0.05, (iou(reposed, truth), iou(unchanged, truth))
