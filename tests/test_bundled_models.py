@@ -50,7 +50,7 @@ def test_model_reposes_a_test_shape_closer_than_leaving_it_unchanged(name):
     from training.metrics import iou_points
 
     rigger = canor_core.load(name)
-    seq = run_test_sequences(rigger.metadata["train_config"])[0]
+    seq = run_test_sequences(rigger.metadata["train_config"], limit=1)[0]
     source, target = seq.frames[0], seq.frames[-1]
     norm = Normalization.of_points(np.asarray(source.mesh.vertices))
     probe = norm.to_object(iou_points(50_000, 0))

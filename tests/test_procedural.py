@@ -4,7 +4,7 @@ import torch
 
 from training.data import SampleSpec, procedural_sequence, sdf_frame_mesh
 from training.geometry import winding_inside
-from training.procedural import CATEGORIES, split_identities, test_sequences
+from training.procedural import CATEGORIES, longest_test_sequences, split_identities
 
 
 @pytest.mark.parametrize("name", sorted(CATEGORIES))
@@ -56,12 +56,12 @@ def test_splits_hold_out_whole_identities():
 def test_test_split_is_the_five_longest_sequences_of_the_test_identities():
     cat = CATEGORIES["quadruped"]
     test_ids = split_identities(20)["test"]
-    picked = test_sequences("quadruped", test_ids)
+    picked = longest_test_sequences("quadruped", test_ids)
     every = [(i, s) for i in test_ids for s in range(cat.n_sequences)]
     assert len(picked) == 5 and set(picked) <= set(every)
     left_out = set(every) - set(picked)
     assert min(cat.sequence_spec(*p).n_frames for p in picked) >= max(cat.sequence_spec(*p).n_frames for p in left_out)
-    assert test_sequences("quadruped", [11]) == [(11, 0), (11, 1), (11, 2)]  # fewer than five: all of them
+    assert longest_test_sequences("quadruped", [11]) == [(11, 0), (11, 1), (11, 2)]  # fewer than five: all of them
 
 
 def test_preprocessed_sequence_is_normalized_by_its_first_frame():

@@ -26,7 +26,7 @@ from canor_core.geometry import grid_cell_samples
 from canor_core.inference import Normalization, surface_samples
 from canor_core.meshing import coarse_to_fine_lattice, lattice_to_mesh
 
-from .procedural import CATEGORIES, split_identities, test_sequences
+from .procedural import CATEGORIES, longest_test_sequences, split_identities
 
 PREPROCESS_VERSION = 3  # bump when preprocessing changes, so old caches are not reused
 Inside = Callable[[np.ndarray], np.ndarray]  # object-space points (Q, 3) -> bool (Q,)
@@ -185,7 +185,7 @@ def load_procedural(category: str, n_identities: int, sequences_per_identity: in
     """A procedural category, preprocessed (or read from the cache) and split by identity.
 
     Train and validation identities use all their sequences; test identities the five
-    longest of theirs (``procedural.test_sequences``), as in the paper's protocol.
+    longest of theirs (``procedural.longest_test_sequences``), as in the paper's protocol.
     """
     if category not in CATEGORIES:
         raise ValueError(f"unknown procedural category {category!r}; choose from {sorted(CATEGORIES)}")
@@ -195,7 +195,7 @@ def load_procedural(category: str, n_identities: int, sequences_per_identity: in
     ids = split_identities(n_identities)
     jobs, owners = [], []
     for split, identities in ids.items():
-        pairs = (test_sequences(category, identities, n_seq) if split == "test" else
+        pairs = (longest_test_sequences(category, identities, n_seq) if split == "test" else
                  [(i, s) for i in identities for s in range(n_seq)])
         for i, s in pairs:
             jobs.append((category, i, s, spec, max_frames, cache_dir))

@@ -32,7 +32,7 @@ from canor_core.inference import Normalization, surface_samples
 from .data import SampleSpec, sdf_frame_mesh
 from .geometry import winding_inside
 from .metrics import CHAMFER_POINTS, IOU_POINTS, chamfer, iou_points, volumetric_iou
-from .procedural import CATEGORIES, split_identities, test_sequences
+from .procedural import CATEGORIES, longest_test_sequences, split_identities
 
 METHODS = ("canor", "source_unchanged", "blob_skinning")
 METRICS = ("iou", "cd_l1", "cd_l2")
@@ -60,12 +60,14 @@ class EvalSequence:
 
 
 def procedural_test_sequences(category: str, n_identities: int, sequences_per_identity: int | None = None,
-                              max_frames: int | None = None, mesh_res: int = 128) -> list[EvalSequence]:
+                              max_frames: int | None = None, mesh_res: int = 128,
+                              limit: int | None = None) -> list[EvalSequence]:
     """The test split of a procedural category: the five longest sequences of the held-out
-    test identities (``procedural.test_sequences``)."""
+    test identities (``procedural.longest_test_sequences``); only the first ``limit`` are built."""
     cat = CATEGORIES[category]
     out = []
-    for identity, seq in test_sequences(category, split_identities(n_identities)["test"], sequences_per_identity):
+    pairs = longest_test_sequences(category, split_identities(n_identities)["test"], sequences_per_identity)
+    for identity, seq in pairs[:limit]:
         n = cat.sequence_spec(identity, seq).n_frames
         n = min(n, max_frames) if max_frames else n
         frames = [procedural_frame(category, identity, seq, t, mesh_res) for t in range(n)]
@@ -100,15 +102,15 @@ def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max
     return out
 
 
-def run_test_sequences(train_config: dict, log=print) -> list[EvalSequence]:
+def run_test_sequences(train_config: dict, log=print, limit: int | None = None) -> list[EvalSequence]:
     """The held-out test split of a training run, from its ``TrainConfig`` as a dict (what a
-    checkpoint's metadata records under "train_config")."""
+    checkpoint's metadata records under "train_config"); its first ``limit`` sequences."""
     tc = train_config
     if tc.get("data_dir"):
         return mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
-                                   tc.get("max_frames"), log=log)
+                                   tc.get("max_frames"), log=log)[:limit]
     return procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
-                                     tc.get("max_frames"))
+                                     tc.get("max_frames"), limit=limit)
 
 
 def _scores(pred_inside: np.ndarray, pred_surface: np.ndarray, true_inside: np.ndarray,

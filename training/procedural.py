@@ -324,7 +324,7 @@ def split_identities(n_identities: int, val_fraction: float = 0.1, test_fraction
     return {"train": ids[:-(n_val + n_test)], "val": ids[-(n_val + n_test):-n_test], "test": ids[-n_test:]}
 
 
-def test_sequences(category: str, test_ids: list[int], n_sequences: int | None = None,
+def longest_test_sequences(category: str, test_ids: list[int], n_sequences: int | None = None,
                    count: int = 5) -> list[tuple[int, int]]:
     """The test split's sequences: the ``count`` longest (paper: the five longest) among
     all sequences of the held-out test identities, as (identity, sequence), in order."""

@@ -278,7 +278,7 @@ def reevaluate(models_dir: Path, name: str, n_sequences: int = 2, log=print) -> 
     card's settings. -> (card's per-sequence numbers, fresh ones), for drift checks."""
     card = json.loads((models_dir / f"{name}.json").read_text())
     rigger = Rigger.load(models_dir / f"{name}.safetensors")
-    sequences = run_test_sequences(rigger.metadata["train_config"], log=log)[:n_sequences]
+    sequences = run_test_sequences(rigger.metadata["train_config"], log=log, limit=n_sequences)
     fresh = evaluate(rigger, sequences, card["max_targets"], card["resolution"], log=log)["sequences"]
     return {k: card["evaluation"]["sequences"][k] for k in fresh}, fresh
 
