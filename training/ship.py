@@ -115,7 +115,8 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
 
 def training_chain(meta: dict, history: list[dict]) -> list[dict]:
     """The runs that made a checkpoint, oldest first: its warm starts (``init_from``, nested)
-    then the run itself. Each: {"train_config", "history", "step", "hardware", "weights_sha256"}."""
+    then the run itself. Each: {"train_config", "history", "step", "hardware"}, the warm
+    starts also "weights_sha256" (see ``training.train.warm_start_record``)."""
     runs, parent = [], meta.get("init_from")
     while parent:
         runs.insert(0, parent)
@@ -128,10 +129,9 @@ def train_command(train_config: dict) -> str:
     """The ``python -m training.train`` command that runs a config: its preset plus every
     field that differs from the preset's value."""
     preset = train_config.get("preset", "tiny")
-    defaults = build_config(preset).to_dict()
-    args = [f"{k}={json.dumps(v, separators=(',', ':')) if not isinstance(v, str) else v}"
-            for k, v in train_config.items() if k not in ("preset",) and defaults.get(k) != v
-            and not (isinstance(v, list) and tuple(v) == defaults.get(k))]
+    defaults = json.loads(json.dumps(build_config(preset).to_dict()))  # as a checkpoint records it (lists)
+    args = [f"{k}={v if isinstance(v, str) else json.dumps(v, separators=(',', ':'))}"
+            for k, v in train_config.items() if k != "preset" and defaults.get(k) != v]
     return "python -m training.train " + shlex.join(["--preset", preset, *args])
 
 
@@ -154,7 +154,7 @@ def hardware() -> str:
     return f"{device}, torch {torch.__version__}, Python {platform.python_version()}"
 
 
-def write_card(path: Path, name: str, command: str, meta: dict, history: list[dict], result: dict, sanity: dict,
+def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict], result: dict, sanity: dict,
                train_minutes: float, hardware: str) -> None:
     cfg = meta["train_config"]
     data = meta["data"]
@@ -181,7 +181,6 @@ def write_card(path: Path, name: str, command: str, meta: dict, history: list[di
                        f"of identities on average (least consistent blob {100 * agree['min_blob']:.0f}%). "
                        "Parts by blob: "
                        + ", ".join(f"{k} {part}" for k, part in enumerate(agree["parts"])) + ".")
-    chain = training_chain(meta, history)
     total_steps = sum(r["train_config"]["steps"] for r in chain)
     warm = ""
     if len(chain) > 1:
@@ -244,9 +243,8 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     result = evaluate(rigger, sequences, max_targets=max_targets, resolution=resolution, log=log)
     identities = None if cfg.data_dir else procedural_identity_frames(cfg.category, cfg.n_identities)
     sanity = blob_sanity(rigger, sequences, max_targets, identities)
-    history = summary["history"]
-    train_minutes = sum(h.get("wall_s", 0.0) for run in training_chain(rigger.metadata, history)
-                        for h in run["history"]) / 60
+    chain = training_chain(rigger.metadata, summary["history"])
+    train_minutes = sum(h.get("wall_s", 0.0) for run in chain for h in run["history"]) / 60
     models_dir.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(ckpt, models_dir / f"{name}.safetensors")
     # A sample the model never saw for demos and the add-on's users: the first test source,
@@ -266,7 +264,7 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
                "weights_sha256": summary["weights_sha256"]}
     (models_dir / f"{name}.json").write_text(json.dumps(numbers, indent=1))
     trained_on = meta.get("hardware") or f"{hardware()} (read when shipping; the run did not record it)"
-    write_card(models_dir / f"{name}.md", name, command, meta, history, result, sanity, train_minutes, trained_on)
+    write_card(models_dir / f"{name}.md", name, command, meta, chain, result, sanity, train_minutes, trained_on)
     size = (models_dir / f"{name}.safetensors").stat().st_size / 1e6
     log(f"[ship] {name}: {models_dir / name}.safetensors ({size:.1f} MB), .json, .md "
         f"in {(time.perf_counter() - t0) / 60:.1f} min")
