@@ -124,10 +124,16 @@ def lattice_to_mesh(lattice: LatticeResult) -> trimesh.Trimesh:
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
     res = values.shape[0] - 1
     step = 2.0 * lattice.bound / res
-    verts, faces, _, _ = marching_cubes(values, level=LEVEL, spacing=(step, step, step),
+    # A shape that reaches the lattice's faces would come out open there (marching cubes
+    # only closes a surface between samples): one layer of far-outside samples around the
+    # lattice caps it, the cap lying a negligible fraction of a cell outside, clipped back.
+    outside = float(min(values.min(), LEVEL)) - 1e6
+    padded = np.pad(values, 1, constant_values=outside)
+    verts, faces, _, _ = marching_cubes(padded, level=LEVEL, spacing=(step, step, step),
                                         gradient_direction="ascent")
     # 'ascent' keeps faces counter-clockwise seen from outside for inside-positive fields.
-    return trimesh.Trimesh(verts - lattice.bound, faces, process=False)
+    verts = np.clip(verts - step - lattice.bound, -lattice.bound, lattice.bound)
+    return trimesh.Trimesh(verts, faces, process=False)
 
 
 def extract_mesh(field: Field, res: int = 128, bound: float = 1.0, method: str = "coarse_to_fine",

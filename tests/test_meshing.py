@@ -21,6 +21,17 @@ def test_marching_cubes_recovers_sphere_radius(method):
     assert abs(mesh.volume - 4 / 3 * np.pi * 0.125) / (4 / 3 * np.pi * 0.125) < 0.01
 
 
+@pytest.mark.parametrize("method", ["dense", "coarse_to_fine"])
+def test_a_shape_reaching_past_the_lattice_is_capped_closed(method):
+    # A sphere of radius 0.6 centred 0.3 off in x pokes out of [-0.75, 0.75]³ on one side.
+    mesh, _ = extract_mesh(sphere_logits(0.6, (0.3, 0.0, 0.0)), res=32, bound=0.75, method=method)
+    assert mesh.is_watertight and mesh.volume > 0
+    assert mesh.vertices.max() <= 0.75 and np.isclose(mesh.vertices[:, 0].max(), 0.75)
+    cap = np.isclose(mesh.vertices[:, 0], 0.75)
+    # The cap is the disc where the sphere crosses the face x = 0.75 (radius sqrt(0.6² − 0.45²)).
+    assert np.linalg.norm(mesh.vertices[cap, 1:], axis=1).max() == pytest.approx(np.sqrt(0.36 - 0.2025), abs=0.05)
+
+
 @pytest.mark.parametrize("field, res, saving", [(sphere_logits(), 64, 3), (sphere_logits(0.2), 128, 5),
                                                 (lambda p: -40.0 * toy_quadruped_sdf(p), 64, 5),
                                                 (lambda p: -40.0 * toy_quadruped_sdf(p), 128, 10)])
