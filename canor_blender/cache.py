@@ -51,16 +51,26 @@ def read_pc2(path: str | os.PathLike) -> tuple[np.ndarray, float, float]:
     return frames.astype(np.float32), start, sampling
 
 
+def _current_umask() -> int:
+    mask = os.umask(0o022)  # the only portable way to read it is to set it, then put it back
+    os.umask(mask)
+    return mask
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike):
     """Yield a temporary path beside ``path``; on success it replaces ``path`` in one rename,
-    on any error (or cancel) it is deleted and ``path`` is left as it was."""
+    on any error (or cancel) it is deleted and ``path`` is left as it was. The finished file
+    gets the permissions of any file the user creates (0666 less the umask: 0644 by default),
+    not the private 0600 of a temporary file, so a render farm or a colleague can read it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
     os.close(fd)
     try:
         yield tmp
+        if os.path.exists(tmp):
+            os.chmod(tmp, 0o666 & ~_current_umask())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
