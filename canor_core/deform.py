@@ -26,7 +26,7 @@ from .blobs import Blobs
 from .geometry import quaternion_to_matrix
 from .voxelize import blob_local_coords
 
-__all__ = ["SurfaceTracker", "blob_skinning", "skinning_weights"]
+__all__ = ["SurfaceTracker", "blob_skinning", "carry_points", "skinning_weights", "weld_vertices"]
 
 
 def skinning_weights(points: torch.Tensor, rest: Blobs, c: float = 1.0) -> torch.Tensor:
@@ -35,28 +35,40 @@ def skinning_weights(points: torch.Tensor, rest: Blobs, c: float = 1.0) -> torch
     Computed as a softmax of log-weights, so points far from every blob (whose weights all
     underflow) still get the blob whose kernel reaches them best instead of NaN.
 
-    Shapes: points (V, 3), rest (1, K) -> (V, K)
+    Shapes: points (V, 3) with rest (1, K) -> (V, K); or batched, (B, V, 3) with (B, K) -> (B, V, K)
     """
-    local = blob_local_coords(points, rest.x.to(points), rest.r.to(points), rest.s.to(points))[0]  # (V, K, 3)
-    log_w = torch.log(rest.o.to(points)[0].clamp_min(1e-12))[None] - c * (local * local).sum(-1)  # (V, K)
-    return torch.softmax(log_w, dim=-1)
+    batched = points.dim() == 3
+    local = blob_local_coords(points, rest.x.to(points), rest.r.to(points), rest.s.to(points))  # (B, V, K, 3)
+    log_w = torch.log(rest.o.to(points).clamp_min(1e-12))[:, None] - c * (local * local).sum(-1)  # (B, V, K)
+    w = torch.softmax(log_w, dim=-1)
+    return w if batched else w[0]
 
 
 def _blob_motions(rest: Blobs, posed: Blobs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-blob affine motion p -> A_k (p − x_k) + x'_k with A_k = R'_k diag(σ_k) R_kᵀ,
-    σ_k = s'_k / s_k the radius edit. Shapes: -> A (K, 3, 3), x (K, 3), x' (K, 3)"""
-    R0 = quaternion_to_matrix(rest.r[0])  # (K, 3, 3)
-    R1 = quaternion_to_matrix(posed.r[0])  # (K, 3, 3)
-    sigma = (posed.s[0] / rest.s[0]).expand(-1, 3)  # (K, 3)
-    A = R1 @ (sigma[:, :, None] * R0.transpose(-1, -2))  # (K, 3, 3)
-    return A, rest.x[0], posed.x[0]
+    σ_k = s'_k / s_k the radius edit. Shapes: -> A (B, K, 3, 3), x (B, K, 3), x' (B, K, 3)"""
+    R0 = quaternion_to_matrix(rest.r)  # (B, K, 3, 3)
+    R1 = quaternion_to_matrix(posed.r)  # (B, K, 3, 3)
+    sigma = (posed.s / rest.s).expand(-1, -1, 3)  # (B, K, 3)
+    A = R1 @ (sigma[..., :, None] * R0.transpose(-1, -2))  # (B, K, 3, 3)
+    return A, rest.x, posed.x
+
+
+def carry_points(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
+    """Points moved by the blobs' motions from ``rest`` to ``posed``, blended by ``weights``;
+    differentiable in both blob sets (the decoder's local path carries source points with it).
+
+    Shapes: points (B, V, 3), weights (B, V, K), rest / posed (B, K) -> (B, V, 3)
+    """
+    A, x0, x1 = _blob_motions(rest.to(points), posed.to(points))
+    offset = points[:, :, None, :] - x0[:, None]  # (B, V, K, 3)
+    moved = torch.einsum("bkij,bvkj->bvki", A, offset) + x1[:, None]  # (B, V, K, 3)
+    return (weights[..., None] * moved).sum(2)
 
 
 def _blend(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
-    """Shapes: points (V, 3), weights (V, K) -> (V, 3)"""
-    A, x0, x1 = _blob_motions(rest.to(points), posed.to(points))
-    moved = torch.einsum("kij,vkj->vki", A, points[:, None, :] - x0[None]) + x1[None]  # (V, K, 3)
-    return (weights[..., None] * moved).sum(1)
+    """Shapes: points (V, 3), weights (V, K), rest / posed (1, K) -> (V, 3)"""
+    return carry_points(points[None], weights[None], rest, posed)[0]
 
 
 def blob_skinning(vertices: np.ndarray, rest: Blobs, posed: Blobs, c: float = 1.0) -> np.ndarray:
@@ -83,6 +95,20 @@ def _edge_averaging(n_vertices: int, faces: np.ndarray | None) -> scipy.sparse.c
     return (scipy.sparse.diags(1.0 / degree) @ adjacency).tocsr().astype(np.float32)
 
 
+def weld_vertices(vertices: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Group vertices closer than about ``tolerance`` (on a grid of that step): each group
+    becomes one point, at the position of its first vertex.
+
+    Shapes: vertices (V, 3) -> copies (V,) int64 (vertex -> point), points (W, 3)
+    """
+    vertices = np.asarray(vertices, np.float64)
+    if len(vertices) == 0:
+        return np.zeros(0, np.int64), vertices.reshape(0, 3)
+    key = np.floor(vertices / tolerance + 0.5).astype(np.int64)  # (V, 3)
+    _, first, copies = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return copies.reshape(-1).astype(np.int64), vertices[first]
+
+
 class SurfaceTracker:
     """Re-poses one mesh, frame after frame, onto a decoded surface.
 
@@ -97,21 +123,37 @@ class SurfaceTracker:
 
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray | None, rest: Blobs, c: float = 1.0,
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
-                 spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768):
+                 spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6):
         self.rest = rest.detach().to("cpu")
-        self.points = torch.as_tensor(np.asarray(rest_vertices), dtype=torch.float32)  # (V, 3)
-        self.weights = skinning_weights(self.points, self.rest, c)  # (V, K)
+        vertices = np.asarray(rest_vertices, np.float64)
+        # Vertices at one position (split normals, UV seams, loose pieces that touch: what glTF
+        # and FBX imports look like) are tracked as one point and written back to every copy,
+        # so they can never come apart. ``weld`` is the distance (normalized units) below which
+        # two vertices count as one; each copy keeps its own tiny rest offset.
+        self.copies, welded = weld_vertices(vertices, weld)  # (V,) vertex -> welded point, (W, 3)
+        self.copy_offset = torch.as_tensor(vertices - welded[self.copies], dtype=torch.float32)  # (V, 3)
+        self.points = torch.as_tensor(welded, dtype=torch.float32)  # (W, 3)
+        self.faces = None  # (F, 3) over welded points, for the fold-over guard
+        if faces is not None and len(faces):
+            faces = self.copies[np.asarray(faces, np.int64)]
+            self.faces = torch.from_numpy(faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
+                                                & (faces[:, 0] != faces[:, 2])])
+        self.weights = skinning_weights(self.points, self.rest, c)  # (W, K)
         self.averaging = _edge_averaging(len(self.points), faces)
         self.iterations, self.max_step, self.chunk = iterations, max_step, chunk
         self.smoothing, self.spread, self.motion_scale = smoothing, spread, motion_scale
-        V = len(self.points)
+        W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
-        self.queried = None  # (S,) vertex indices the decoder is asked at; None: all
-        if self.averaging is not None and V > max_queries:
-            self.queried = torch.from_numpy(np.sort(np.random.default_rng(0).permutation(V)[:max_queries]))
+        self.queried = None  # (S,) welded points the decoder is asked at; None: all
+        if self.averaging is not None and W > max_queries:
+            self.queried = torch.from_numpy(np.sort(np.random.default_rng(0).permutation(W)[:max_queries]))
+
+    def _unweld(self, p: torch.Tensor) -> np.ndarray:
+        """Welded points -> every vertex. Shapes: (W, 3) -> (V, 3) float64"""
+        return (p[torch.from_numpy(self.copies)] + self.copy_offset).double().numpy()
 
     def skin(self, posed: Blobs) -> torch.Tensor:
-        """Blob skinning of the rest vertices. Shapes: -> (V, 3)"""
+        """Blob skinning of the (welded) rest points. Shapes: -> (W, 3)"""
         return _blend(self.points, self.weights, self.rest, posed.detach().to("cpu"))
 
     def _smooth(self, d: np.ndarray, passes: int) -> np.ndarray:
@@ -158,6 +200,25 @@ class SurfaceTracker:
             q = q + self._newton_step(field, q).to(q)
         return q - start
 
+    def _unfold(self, skinned: torch.Tensor, correction: torch.Tensor, passes: int = 6) -> torch.Tensor:
+        """The correction, halved at the corners of every face it turns more than 90° from the
+        skinned face (a fold-over), until none is left; after ``passes`` halvings it is dropped
+        at such corners (which ends it: with no correction left the mesh is the skinned one)."""
+        if self.faces is None or not len(self.faces):
+            return correction
+        def normals(p: torch.Tensor) -> torch.Tensor:
+            t = p[self.faces]  # (F, 3, 3)
+            return torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        n_skin = normals(skinned)
+        for i in range(len(skinned) + passes):
+            folded = (normals(skinned + correction) * n_skin).sum(-1) < 0  # (F,)
+            if not folded.any():
+                break
+            corners = torch.unique(self.faces[folded])
+            correction = correction.clone()
+            correction[corners] *= 0.5 if i < passes else 0.0
+        return correction
+
     def set_rest_field(self, field: Callable[[torch.Tensor], torch.Tensor]) -> None:
         """The decoded surface of the rest pose. The rest mesh's own pull toward it (the
         decoder's reconstruction error, not motion) is then subtracted from every frame's
@@ -172,7 +233,7 @@ class SurfaceTracker:
         """The rest mesh in a pose: skinned, then (with a field) tracked onto its surface.
 
         ``field`` maps normalized points (Q, 3) to occupancy logits (Q,), e.g. ``Rigger.field``.
-        Shapes: -> (V, 3) float64, normalized space.
+        Shapes: -> (V, 3) float64, normalized space (every vertex, welded copies together).
         """
         p = self.skin(posed)
         if field is not None and self.iterations > 0:
@@ -180,7 +241,7 @@ class SurfaceTracker:
             pull = self._pull(field, start)
             if self.rest_pull is not None:
                 w = self.weights if self.queried is None else self.weights[self.queried]
-                A, _, _ = _blob_motions(self.rest, posed.detach().to("cpu"))
+                A = _blob_motions(self.rest, posed.detach().to("cpu"))[0][0]
                 A_blend = torch.einsum("sk,kij->sij", w, A.to(w))  # (S, 3, 3)
                 pull = pull - torch.einsum("sij,sj->si", A_blend, self.rest_pull)
             correction = torch.from_numpy(np.ascontiguousarray(self._spread(pull), np.float32))
@@ -189,5 +250,5 @@ class SurfaceTracker:
                 # shape, and what the decoder changes there is its own noise.
                 moved = (p - self.points).norm(dim=-1, keepdim=True)  # (V, 1)
                 correction = correction * (moved / self.motion_scale).clamp(max=1.0)
-            p = p + correction
-        return p.double().numpy()
+            p = p + self._unfold(p, correction)
+        return self._unweld(p)

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -96,3 +98,46 @@ def test_models_resolve_by_name_or_path(tmp_path):
     assert resolve_model(tmp_path / "mine.safetensors") == tmp_path / "mine.safetensors"
     with pytest.raises(InputError, match="no bundled model named 'unicorn'"):
         resolve_model("unicorn")
+
+
+CHARACTERS = Path(__file__).resolve().parents[2] / "shared" / "data" / "quaternius" / "characters"
+
+
+@pytest.mark.skipif(not (CHARACTERS / "Witch.glb").exists(), reason="shared data not present")
+def test_tracking_keeps_a_gltf_characters_split_vertices_together_and_folds_nothing():
+    """A glTF import: 9,798 vertices at 3,800 positions (split normals, UV seams, loose
+    pieces that touch). Every copy of a position must move as one, in every frame, and no
+    face may turn over where blob skinning did not turn it."""
+    from training.mesh_io import read_animated_file
+
+    seq = read_animated_file(CHARACTERS / "Witch.glb", max_frames=1)[0]
+    verts, faces = seq.vertices[0].astype(np.float64), seq.faces
+    _, group = np.unique(verts, axis=0, return_inverse=True)
+    group = group.ravel()
+    assert len(verts) > 2 * (group.max() + 1)  # mostly split vertices
+    rigger = Rigger.load("animals")
+    rig = rigger.rig((verts, faces), seed=0)
+    track, skin = rigger.tracker(rig, verts, faces), rigger.tracker(rig, verts, faces, iterations=0)
+    height = np.ptp(verts, 0).max()
+    top = np.argsort(rig.rest_pose().location[:, 2])[-3:]
+
+    def normals(p):
+        t = p[faces]
+        return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+
+    rest_normals = normals(verts)
+    real = np.linalg.norm(rest_normals, axis=1) > 1e-12
+    for amount in (0.05, 0.1, 0.15):
+        pose = rig.rest_pose()
+        pose.location[top[0]] += np.array([1.0, 0.0, 0.5]) * amount * height
+        pose.location[top[1]] += np.array([-0.8, 0.5, 0.0]) * amount * height
+        pose.location[top[2]] -= np.array([0.0, 0.0, 0.6]) * amount * height
+        out, skinned = track(pose), skin(pose)
+        assert np.abs(out - skinned).max() > 1e-3 * height  # the tracker did correct the mesh
+        center = np.zeros((group.max() + 1, 3))
+        np.add.at(center, group, out)
+        center /= np.bincount(group)[:, None]
+        assert np.linalg.norm(out - center[group], axis=1).max() < 1e-5  # copies stay together
+        flipped_by_skin = (normals(skinned) * rest_normals).sum(1) < 0
+        folded = ((normals(out) * normals(skinned)).sum(1) < 0) & real & ~flipped_by_skin
+        assert folded.sum() == 0
