@@ -37,6 +37,14 @@ class CanorConfig:
     kernel_c: float = 1.0  # softness c of the blob kernel exp(-c |local|²)
     init_radius: float = 0.12  # radius a freshly initialized blob starts near (normalized units)
     mlp_ratio: int = 2  # hidden width of transformer MLPs, as a multiple of dim
+    # Deviation from the paper (0 = the paper's decoder): each occupancy query also attends to
+    # its local_k nearest source points, carried to the pose by the blobs (blob skinning),
+    # with their point features, so surface detail need not pass through the 8³ grid.
+    local_k: int = 0
+    local_scale: float = 0.05  # length unit of the query-to-point offsets of the local path
+    # Octaves of γ(local) in the augmented blob features (None: pe_freqs). local is in units
+    # of the radius, so high octaves make the loss very steep in s.
+    augment_freqs: int | None = None
 
     def __post_init__(self) -> None:
         positive = ("n_blobs", "dim", "n_heads", "n_points", "encoder_blocks", "knn",
@@ -53,6 +61,13 @@ class CanorConfig:
             raise ConfigError(f"radius_mode must be one of {RADIUS_MODES}, got {self.radius_mode!r}")
         if not self.half_extent > 0 or not self.init_radius > 0 or not self.kernel_c > 0:
             raise ConfigError("half_extent, init_radius and kernel_c must be positive")
+        local_k_ok = isinstance(self.local_k, int) and not isinstance(self.local_k, bool)
+        if not local_k_ok or not 0 <= self.local_k <= self.n_points:
+            raise ConfigError(f"local_k must be an integer in [0, n_points], got {self.local_k!r}")
+        if not self.local_scale > 0:
+            raise ConfigError("local_scale must be positive")
+        if self.augment_freqs is not None and (not isinstance(self.augment_freqs, int) or self.augment_freqs < 0):
+            raise ConfigError(f"augment_freqs must be None or an integer >= 0, got {self.augment_freqs!r}")
         if self.knn > self.n_points:
             raise ConfigError(f"knn ({self.knn}) cannot exceed n_points ({self.n_points})")
 
@@ -64,6 +79,10 @@ class CanorConfig:
     def pe_dim(self) -> int:
         """Width of γ(p) for a 3-D point: the point itself plus sin and cos per octave."""
         return 3 + 3 * 2 * self.pe_freqs
+
+    @property
+    def augment_octaves(self) -> int:
+        return self.pe_freqs if self.augment_freqs is None else self.augment_freqs
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

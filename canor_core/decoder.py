@@ -11,8 +11,54 @@ from torch import nn
 from .attention import MLP, Attention
 from .blobs import Blobs
 from .config import CanorConfig
+from .deform import carry_points, skinning_weights
 from .geometry import grid_points, positional_encoding
 from .voxelize import voxelize
+
+LOCAL_CHUNK = 16384  # queries per chunk on the local path: its distances are (chunk, N) floats
+
+LocalContext = tuple[torch.Tensor, torch.Tensor]  # carried source points (B, N, 3), their features (B, N, C)
+
+
+class LocalDetail(nn.Module):
+    """Attention of each query to its k nearest carried source points (a deviation from the
+    paper, ``CanorConfig.local_k``): keys and values are the points' features plus an
+    embedding of the query-to-point offset, so a query near the surface reads the local
+    geometry directly. Neighbours are chosen by distance, then gathered by flat index."""
+
+    def __init__(self, dim: int, k: int, scale: float):
+        super().__init__()
+        self.k, self.scale = k, scale
+        self.norm_q = nn.LayerNorm(dim)
+        self.to_q = nn.Linear(dim, dim, bias=False)
+        self.norm_context = nn.LayerNorm(dim)
+        self.to_kv = nn.Linear(dim, 2 * dim, bias=False)
+        self.offset = MLP(4, dim, dim)
+        self.out = nn.Linear(dim, dim)
+
+    def context_kv(self, context: LocalContext) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Shapes: -> points (B, N, 3), keys (B, N, C), values (B, N, C)"""
+        points, features = context
+        k, v = self.to_kv(self.norm_context(features)).chunk(2, dim=-1)
+        return points, k, v
+
+    def forward(self, h: torch.Tensor, queries: torch.Tensor,
+                kv: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """Shapes: h (B, Q, C), queries (B, Q, 3) -> (B, Q, C)"""
+        points, keys, values = kv
+        B, Q, C = h.shape
+        N = points.shape[1]
+        with torch.no_grad():
+            idx = torch.cdist(queries, points).topk(self.k, dim=-1, largest=False).indices  # (B, Q, k)
+        flat = (idx + torch.arange(B, device=idx.device)[:, None, None] * N).reshape(-1)  # (B·Q·k,)
+        near = points.reshape(B * N, 3)[flat].view(B, Q, self.k, 3)
+        rel = (queries[:, :, None, :] - near) / self.scale  # (B, Q, k, 3)
+        pos = self.offset(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], dim=-1))  # (B, Q, k, C)
+        k = keys.reshape(B * N, C)[flat].view(B, Q, self.k, C) + pos
+        v = values.reshape(B * N, C)[flat].view(B, Q, self.k, C) + pos
+        q = self.to_q(self.norm_q(h))  # (B, Q, C)
+        att = torch.einsum("bqc,bqkc->bqk", q, k).div(math.sqrt(C)).softmax(-1)  # (B, Q, k)
+        return self.out(torch.einsum("bqk,bqkc->bqc", att, v))  # (B, Q, C)
 
 
 class DecoderLayer(nn.Module):
@@ -48,7 +94,7 @@ class Decoder(nn.Module):
         self.background_weight_raw = nn.Parameter(torch.tensor(math.log(math.expm1(0.05))))
         # A distinct (not zero) feature, so empty space reads differently from any blob at once.
         self.background_feature = nn.Parameter(torch.randn(d))
-        self.augment = MLP(e, d, d)  # W_θ of the augmented blob features
+        self.augment = MLP(3 + 6 * cfg.augment_octaves, d, d)  # W_θ of the augmented blob features
         # Splatted features are a weight-normalized blend whose scale varies over orders of
         # magnitude between cells; normalizing each cell keeps the blobs' signal on par with
         # the grid's positional encoding, or the decoder learns to ignore the blobs.
@@ -62,6 +108,7 @@ class Decoder(nn.Module):
         self.query_attn = Attention(d, cfg.n_heads)
         self.norm_query = nn.LayerNorm(d)
         self.occupancy_head = MLP(d, cfg.mlp_ratio * d, 1)
+        self.local = LocalDetail(d, cfg.local_k, cfg.local_scale) if cfg.local_k else None
 
     @property
     def background_weight(self) -> torch.Tensor:
@@ -72,22 +119,34 @@ class Decoder(nn.Module):
         cfg = self.cfg
         return voxelize(self.grid, blobs.x, blobs.r, blobs.s, blobs.o, blobs.f,
                         self.background_weight, self.background_feature,
-                        augment=lambda local: self.augment(positional_encoding(local, cfg.pe_freqs)),
+                        augment=lambda local: self.augment(positional_encoding(local, cfg.augment_octaves)),
                         c=cfg.kernel_c)
 
-    def forward(self, blobs: Blobs, features: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    def forward(self, blobs: Blobs, features: torch.Tensor | None,
+                source: tuple[torch.Tensor, Blobs] | None = None) -> dict:
         """Decode blobs (conditioned on the source's point features) into grid tokens.
 
-        Shapes: blobs (B, K), features F (B, N, C) -> tokens (B, G, C), grid_weights (B, G)
+        ``source``: the source's points and the blobs they were encoded with, which the local
+        path (``cfg.local_k``) carries to ``blobs``' pose; ignored by the paper's decoder.
+
+        Shapes: blobs (B, K), features F (B, N, C), source ((B, N, 3), (B, K))
+            -> tokens (B, G, C), grid_weights (B, G), local (carried points (B, N, 3), F) or None
         """
         if self.cfg.identity_conditioning and features is None:
             raise ValueError("this model is identity-conditioned: pass the source's point features")
+        local = None
+        if self.local is not None:
+            if source is None or features is None:
+                raise ValueError("this model has a local path: pass the source's points, blobs and features")
+            points, rest = source
+            weights = skinning_weights(points, rest, self.cfg.kernel_c)  # (B, N, K)
+            local = (carry_points(points, weights, rest, blobs), features)
         grid_feats, grid_weights = self.voxelize(blobs)  # (B, G, C), (B, G)
         grid_pe = self.grid_pe(positional_encoding(self.grid, self.cfg.pe_freqs))  # (G, C)
         tokens = self.token_in(self.norm_grid(grid_feats)) + grid_pe  # (B, G, C)
         for layer in self.layers:
             tokens = layer(tokens, features)  # (B, G, C)
-        return {"tokens": self.norm_tokens(tokens), "grid_weights": grid_weights}
+        return {"tokens": self.norm_tokens(tokens), "grid_weights": grid_weights, "local": local}
 
     def token_volume(self, tokens: torch.Tensor) -> torch.Tensor:
         """Grid tokens as a volume for trilinear sampling. Shapes: (B, G, C) -> (B, C, R, R, R)"""
@@ -106,17 +165,26 @@ class Decoder(nn.Module):
         sampled = F.grid_sample(volume, coords, mode="bilinear", padding_mode="border", align_corners=False)
         return sampled.view(B, -1, Q).transpose(1, 2)  # (B, Q, C)
 
-    def occupancy(self, tokens: torch.Tensor, queries: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+    def occupancy(self, tokens: torch.Tensor, queries: torch.Tensor, chunk: int = 65536,
+                  local: LocalContext | None = None) -> torch.Tensor:
         """Occupancy logits at arbitrary points, in chunks of at most ``chunk`` queries.
+        ``local``: what ``forward`` returned under "local" (needed when ``cfg.local_k`` > 0).
 
         Shapes: tokens (B, G, C), queries (B, Q, 3) -> logits (B, Q)
         """
+        if self.local is not None and local is None:
+            raise ValueError("this model has a local path: pass the decoded 'local' context")
         kv = self.query_attn.context_kv(tokens)  # shared by every chunk
+        local_kv = self.local.context_kv(local) if self.local is not None else None
+        if local_kv is not None:
+            chunk = min(chunk, LOCAL_CHUNK)
         volume = self.token_volume(tokens)  # (B, C, R, R, R)
         out = []
         for start in range(0, queries.shape[1], chunk):
             x = queries[:, start:start + chunk]  # (B, q, 3)
             q = self.query_embed(positional_encoding(x, self.cfg.pe_freqs)) + self.sample_volume(volume, x)
+            if local_kv is not None:
+                q = q + self.local(q, x, local_kv)
             h = q + self.query_attn(q, kv=kv)  # (B, q, C)
             out.append(self.occupancy_head(self.norm_query(h)).squeeze(-1))  # (B, q)
         return torch.cat(out, dim=1)

@@ -315,23 +315,28 @@ class Rigger:
             scale = scale.log().mean(-1, keepdim=True).exp()  # geometric mean, (1, K, 1)
         return Blobs(x=x, r=r, s=blobs.s * scale, o=blobs.o, f=blobs.f)
 
-    @torch.no_grad()
-    def decode(self, rig: Rig, pose: Pose | None = None) -> torch.Tensor:
-        """Decoded grid tokens for a pose; reuse them for many occupancy queries.
+    def _decode(self, rig: Rig, posed: Blobs) -> dict:
+        points = torch.from_numpy(np.ascontiguousarray(rig.points, np.float32))[None].to(self.device)
+        return self.model.decode(posed, self.features(rig), source=(points, rig.blobs.to(self.device)))
 
-        Shapes: -> (1, G, C)
+    @torch.no_grad()
+    def decode(self, rig: Rig, pose: Pose | None = None) -> dict:
+        """The decoded pose (grid tokens, and the carried source points of a model with a
+        local path); reuse it for many occupancy queries (``occupancy``, ``field``).
+
+        Shapes: -> {"tokens": (1, G, C), "local": None or ((1, N, 3), (1, N, C)), ...}
         """
         self._check_rig(rig)
-        return self.model.decode(self.posed_blobs(rig, pose), self.features(rig))["tokens"]
+        return self._decode(rig, self.posed_blobs(rig, pose))
 
     @torch.no_grad()
     def occupancy(self, rig: Rig, points: np.ndarray, pose: Pose | None = None,
-                  tokens: torch.Tensor | None = None) -> np.ndarray:
+                  decoded: dict | None = None) -> np.ndarray:
         """Occupancy probabilities at object-space points. Shapes: (Q, 3) -> (Q,)"""
-        tokens = self.decode(rig, pose) if tokens is None else tokens
+        decoded = self.decode(rig, pose) if decoded is None else decoded
         q = torch.as_tensor(rig.normalization.to_normalized(_finite_array(points, "query points", (-1, 3))),
-                            dtype=torch.float32, device=self.device)[None]
-        return torch.sigmoid(self.model.occupancy(tokens, q))[0].cpu().numpy()
+                            dtype=torch.float32, device=self.device)
+        return torch.sigmoid(self.field(decoded)(q)).cpu().numpy()
 
     @torch.no_grad()
     def repose(self, rig: Rig, pose: Pose | None = None, resolution: int = 128,
@@ -341,8 +346,7 @@ class Rigger:
         ``bound`` (normalized units, default the decoder's half-extent) is the half-side of
         the meshed cube. An empty mesh means the decoder saw no surface in that pose.
         """
-        tokens = self.decode(rig, pose)
-        mesh, _ = extract_mesh(self.field(tokens), resolution, bound or self.cfg.half_extent, method)
+        mesh, _ = extract_mesh(self.field(self.decode(rig, pose)), resolution, bound or self.cfg.half_extent, method)
         mesh.vertices = rig.normalization.to_object(mesh.vertices)
         return mesh
 
@@ -366,7 +370,7 @@ class Rigger:
         track = SurfaceTracker(norm.to_normalized(verts), faces, rig.blobs, c=self.cfg.kernel_c, **options)
 
         def decoded(posed: Blobs):
-            return self.field(self.model.decode(posed, self.features(rig))["tokens"])
+            return self.field(self._decode(rig, posed))
 
         if track.iterations and relative_to_rest:
             with torch.no_grad():
@@ -379,10 +383,12 @@ class Rigger:
 
         return repose_vertices
 
-    def field(self, tokens: torch.Tensor):
-        """Occupancy logits of decoded tokens as a function of normalized points (Q, 3)."""
+    def field(self, decoded: dict):
+        """Occupancy logits of a decoded pose (``decode``) as a function of normalized points (Q, 3)."""
+        tokens, local = decoded["tokens"], decoded.get("local")
+
         def logits(points: torch.Tensor) -> torch.Tensor:
-            return self.model.occupancy(tokens, points.to(self.device)[None])[0]
+            return self.model.occupancy(tokens, points.to(self.device)[None], local=local)[0]
         return logits
 
 

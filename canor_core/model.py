@@ -27,11 +27,15 @@ class CanorModel(nn.Module):
             raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
         return self.encoder(points)
 
-    def decode(self, blobs: Blobs, features: torch.Tensor | None) -> dict[str, torch.Tensor]:
-        return self.decoder(blobs, features if self.cfg.identity_conditioning else None)
+    def decode(self, blobs: Blobs, features: torch.Tensor | None,
+               source: tuple[torch.Tensor, Blobs] | None = None) -> dict:
+        """Shapes: blobs (B, K), features (B, N, C), source (points (B, N, 3), their blobs (B, K))
+            -> {"tokens": (B, G, C), "grid_weights": (B, G), "local": context or None}"""
+        return self.decoder(blobs, features, source)
 
-    def occupancy(self, tokens: torch.Tensor, queries: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
-        return self.decoder.occupancy(tokens, queries, chunk)
+    def occupancy(self, tokens: torch.Tensor, queries: torch.Tensor, chunk: int = 65536,
+                  local=None) -> torch.Tensor:
+        return self.decoder.occupancy(tokens, queries, chunk, local)
 
     def forward(self, source: torch.Tensor, target: torch.Tensor, queries: torch.Tensor) -> dict:
         """The training tuple: identity (s, o, f) and point features from the source frame M,
@@ -43,8 +47,8 @@ class CanorModel(nn.Module):
         src = self.encode(source)
         tgt = src if target is source else self.encode(target)
         blobs = Blobs.combine(pose_of=tgt["blobs"], identity_of=src["blobs"])
-        decoded = self.decode(blobs, src["features"])
-        logits = self.occupancy(decoded["tokens"], queries)
+        decoded = self.decode(blobs, src["features"], source=(source, src["blobs"]))
+        logits = self.occupancy(decoded["tokens"], queries, local=decoded["local"])
         return {"logits": logits, "grid_weights": decoded["grid_weights"], "blobs": blobs,
                 "source": src, "target": tgt}
 

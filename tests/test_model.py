@@ -100,3 +100,33 @@ def test_token_volume_sampling_is_trilinear_in_the_grid_order(model, cfg):
     assert torch.allclose(at_cells, tokens, atol=1e-6)
     between = (grid[None, :1] + grid[None, 1:2]) / 2  # halfway between two neighbouring cells
     assert torch.allclose(model.decoder.sample_volume(volume, between), between, atol=1e-6)
+
+
+def test_local_path_reads_the_source_points_carried_by_the_blobs(cfg):
+    """local_k > 0: a query near a source point reads it where the blobs carry it. Moving
+    every blob by t moves the carried points by t, and the occupancy field with them."""
+    torch.manual_seed(0)
+    model = CanorModel(cfg.replace(local_k=4)).eval()
+    for p in model.decoder.local.parameters():  # a fresh model's local path is near zero; make it matter
+        torch.nn.init.normal_(p, std=0.5)
+    src = torch.rand(1, cfg.n_points, 3) - 0.5
+    queries = torch.rand(1, 300, 3) - 0.5
+    shift = torch.tensor([0.1, -0.05, 0.02])
+    with torch.no_grad():
+        enc = model.encode(src)
+        blobs = enc["blobs"]
+        moved = blobs.with_pose(blobs.x + shift, blobs.r)
+        rest = model.decode(blobs, enc["features"], source=(src, blobs))
+        posed = model.decode(moved, enc["features"], source=(src, blobs))
+        assert torch.allclose(rest["local"][0], src, atol=1e-5)  # rest pose: the points themselves
+        assert torch.allclose(posed["local"][0], src + shift, atol=1e-5)
+        a = model.decoder.local(torch.zeros(1, 300, cfg.dim), queries, model.decoder.local.context_kv(rest["local"]))
+        b = model.decoder.local(torch.zeros(1, 300, cfg.dim), queries + shift,
+                                model.decoder.local.context_kv(posed["local"]))
+        assert torch.allclose(a, b, atol=1e-4) and a.abs().max() > 1e-2
+        logits = model.occupancy(posed["tokens"], queries, chunk=37, local=posed["local"])
+        assert torch.allclose(logits, model.occupancy(posed["tokens"], queries, local=posed["local"]), atol=1e-5)
+    # The carried points depend on the target's pose, so the loss trains the pose heads through them.
+    out = model(src, src + shift, queries)
+    out["logits"].sum().backward()
+    assert model.decoder.local.offset[0].weight.grad.abs().sum() > 0

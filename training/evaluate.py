@@ -138,8 +138,7 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         true_inside = target.inside(probe_obj)
         true_surface = norm.to_normalized(surface_samples(target.mesh, CHAMFER_POINTS, seed + 2 + t))
         pose = rigger.pose_of(target.mesh, rig, seed=seed)
-        tokens = rigger.decode(rig, pose)
-        pred_inside = rigger.occupancy(rig, probe_obj, tokens=tokens) > 0.5
+        pred_inside = rigger.occupancy(rig, probe_obj, decoded=rigger.decode(rig, pose)) > 0.5
         mesh = rigger.repose(rig, pose, resolution=resolution)
         pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, seed + 3)) if len(mesh.faces)
                         else np.zeros((0, 3)))

@@ -237,8 +237,9 @@ def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) ->
         for t in sorted(set(targets.tolist())):
             tgt = torch.from_numpy(seq.surface[t, rng.choice(seq.surface.shape[1], n_p, replace=False)])[None]
             blobs = enc["blobs"].with_pose(**model.encode(tgt.to(device))["blobs"].pose())
-            tokens = model.decode(blobs, enc["features"])["tokens"]
-            pred = (model.occupancy(tokens, torch.from_numpy(seq.uniform[t])[None].to(device))[0] > 0).cpu().numpy()
+            dec = model.decode(blobs, enc["features"], source=(src, enc["blobs"]))
+            queries = torch.from_numpy(seq.uniform[t])[None].to(device)
+            pred = (model.occupancy(dec["tokens"], queries, local=dec["local"])[0] > 0).cpu().numpy()
             truth = seq.uniform_occ[t] > 0.5
             ious.append(iou(pred, truth))
             unchanged.append(iou(seq.uniform_occ[0] > 0.5, truth))

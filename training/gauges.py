@@ -1,0 +1,128 @@
+"""Learning gauges that can tell a fix from noise: rest reconstruction and re-pose IoU.
+
+    python -m training.gauges runs/abl/base/checkpoint.safetensors --held-out 45 46 47 48 49 --seen 0 1 2
+
+For each procedural identity, its longest sequence: frame 0 is the source.
+
+* **rest**: the source decoded in its own pose (source = target). Every re-pose is capped by
+  it; on identities the model trained on it is the overfit check.
+* **re-pose**: the source re-posed with the pose regressed from each target (the paper's
+  protocol), next to the source left unchanged and blob skinning on the same points.
+
+The decoded occupancy is read directly (no meshing), and each IoU is estimated at points
+uniform in the union of both shapes' bounding boxes padded by 0.05 (DESIGN.md): the same
+expectation as in any box that holds both shapes, far lower variance than the cube.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from canor_core import Rigger
+from canor_core.deform import blob_skinning
+from canor_core.inference import Normalization
+
+from .evaluate import EvalSequence, procedural_frame
+from .geometry import winding_inside
+from .metrics import volumetric_iou
+from .procedural import CATEGORIES
+
+GAUGE_POINTS = 100_000
+BOX_PAD = 0.05
+
+
+def union_box_points(a: np.ndarray, b: np.ndarray, n: int, seed: int, pad: float = BOX_PAD) -> np.ndarray:
+    """Points uniform in the union of two point sets' bounding boxes, padded. Shapes: -> (n, 3)"""
+    both = np.concatenate([a, b])
+    lo, hi = both.min(0) - pad, both.max(0) + pad
+    return np.random.default_rng(seed).uniform(lo, hi, (n, 3))
+
+
+def gauge_sequences(category: str, identities: list[int], max_frames: int | None = 16,
+                    mesh_res: int = 96) -> list[EvalSequence]:
+    """The longest sequence of each identity (at most ``max_frames`` frames)."""
+    cat = CATEGORIES[category]
+    out = []
+    for i in identities:
+        seq = max(range(cat.n_sequences), key=lambda s: (cat.sequence_spec(i, s).n_frames, -s))
+        n = cat.sequence_spec(i, seq).n_frames
+        n = min(n, max_frames) if max_frames else n
+        frames = [procedural_frame(category, i, seq, t, mesh_res) for t in range(n)]
+        out.append(EvalSequence(f"{category}/id{i:03d}/seq{seq}", frames))
+    return out
+
+
+def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_points: int = GAUGE_POINTS,
+                   seed: int = 0) -> dict[str, float]:
+    """Rest IoU, and mean re-pose / unchanged / blob-skinning IoU over evenly spaced targets."""
+    source = seq.frames[0]
+    norm = Normalization.of_points(np.asarray(source.mesh.vertices))
+    rig = rigger.rig(source.mesh, seed=seed)
+    src_v = np.asarray(source.mesh.vertices)
+    pts = union_box_points(src_v, src_v, n_points, seed)
+    rest = volumetric_iou(rigger.occupancy(rig, pts) > 0.5, source.inside(pts))
+    targets = sorted(set(np.linspace(1, len(seq.frames) - 1, n_targets).round().astype(int).tolist()))
+    rows = []
+    rest_verts = norm.to_normalized(src_v)
+    for t in targets:
+        target = seq.frames[t]
+        pts = union_box_points(src_v, np.asarray(target.mesh.vertices), n_points, seed + t)
+        truth = target.inside(pts)
+        pose = rigger.pose_of(target.mesh, rig, seed=seed)
+        skinned = norm.to_object(blob_skinning(rest_verts, rig.blobs, rigger.posed_blobs(rig, pose).to("cpu")))
+        rows.append({
+            "repose": volumetric_iou(rigger.occupancy(rig, pts, pose) > 0.5, truth),
+            "unchanged": volumetric_iou(source.inside(pts), truth),
+            "skinning": volumetric_iou(winding_inside(trimesh.Trimesh(skinned, source.mesh.faces, process=False),
+                                                      pts), truth)})
+    return {"rest": rest, **{k: float(np.mean([r[k] for r in rows])) for k in rows[0]}, "targets": len(rows)}
+
+
+def gauges(rigger: Rigger, sequences: list[EvalSequence], n_targets: int = 4, log=print) -> dict:
+    rows = {}
+    for seq in sequences:
+        rows[seq.name] = gauge_sequence(rigger, seq, n_targets)
+        log(f"[gauge] {seq.name}: " + " ".join(f"{k} {v:.4f}" for k, v in rows[seq.name].items() if k != "targets"))
+    keys = ("rest", "repose", "unchanged", "skinning")
+    return {"sequences": rows, "mean": {k: float(np.mean([r[k] for r in rows.values()])) for k in keys}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("checkpoint")
+    parser.add_argument("--category", help="procedural category (default: the checkpoint's)")
+    parser.add_argument("--held-out", type=int, nargs="*", default=[45, 46, 47, 48, 49],
+                        help="identities the run never saw (a run of n identities trains on ids < n)")
+    parser.add_argument("--seen", type=int, nargs="*", default=[0, 1, 2], help="training identities")
+    parser.add_argument("--targets", type=int, default=4)
+    parser.add_argument("--json", help="write the result here")
+    args = parser.parse_args(argv)
+    rigger = Rigger.load(args.checkpoint)
+    tc = rigger.metadata.get("train_config") or {}
+    category = args.category or tc.get("category")
+    if category not in CATEGORIES or tc.get("data_dir"):
+        print(f"error: the gauges need a procedural category; got {category!r}", file=sys.stderr)
+        return 2
+    n_train = tc.get("n_identities")
+    if n_train is not None and any(i < n_train for i in args.held_out):
+        print(f"error: the run trained on identities below {n_train}; --held-out must be >= {n_train}",
+              file=sys.stderr)
+        return 2
+    result = {"checkpoint": args.checkpoint, "step": rigger.metadata.get("step")}
+    for split, ids in (("held_out", args.held_out), ("seen", args.seen)):
+        if ids:
+            result[split] = gauges(rigger, gauge_sequences(category, ids), args.targets)
+            print(f"[gauge] {split} mean: " + " ".join(f"{k} {v:.4f}" for k, v in result[split]["mean"].items()))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
