@@ -1,6 +1,7 @@
-"""Batch re-posing: ``blender -b -c canor_repose ...`` or ``canor_blender.cli.main([...])``.
+"""Batch re-posing: ``blender -b -c canor_repose ...``, or ``main([...])`` of this module
+(``bl_ext.<repo>.canor.cli`` once the extension is installed, ``canor_blender.cli`` in a checkout).
 
-Takes a mesh file (anything trimesh reads) or a .blend, a model, and a poses file (the JSON
+Takes a mesh file (glTF / FBX through Blender's importers, anything else trimesh reads) or a .blend, a model, and a poses file (the JSON
 the add-on's "Export poses" writes); rigs the mesh, keyframes the blob empties from the
 poses, bakes, and writes a .blend with the animation and its cache, and optionally one mesh
 file per frame. Exit code 0 on success; 1 with a one-line reason on bad input.
@@ -40,20 +41,46 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+BLENDER_IMPORTERS = {".glb": "gltf", ".gltf": "gltf", ".fbx": "fbx"}  # read by Blender (Draco, skins)
+
+
+def _pick_mesh(path: Path, name: str | None) -> bpy.types.Object:
+    """The mesh object named ``name``, or the scene's only mesh (bone display shapes aside)."""
+    scene = bpy.context.scene
+    if name is not None:
+        obj = scene.objects.get(name)
+        if obj is None or obj.type != "MESH":
+            raise api.RigError(f"{path} has no mesh object named {name!r}")
+        return obj
+    bone_shapes = {pb.custom_shape.name for o in scene.objects if o.type == "ARMATURE"
+                   for pb in o.pose.bones if pb.custom_shape}
+    meshes = [o for o in scene.objects if o.type == "MESH" and o.canor.role == "NONE" and o.name not in bone_shapes]
+    if len(meshes) != 1:
+        names = ", ".join(sorted(o.name for o in meshes)[:8])
+        raise api.RigError(f"{path} has {len(meshes)} mesh objects{f' ({names})' if names else ''}; "
+                           "name one with --object")
+    return meshes[0]
+
+
 def _load_mesh_object(path: Path, name: str | None) -> bpy.types.Object:
-    if not path.exists():
+    if not path.is_file():
         raise api.RigError(f"mesh file not found: {path}")
-    if path.suffix.lower() == ".blend":
-        bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
-        meshes = [o for o in bpy.context.scene.objects if o.type == "MESH" and o.canor.role == "NONE"]
-        if name is not None:
-            obj = bpy.context.scene.objects.get(name)
-            if obj is None or obj.type != "MESH":
-                raise api.RigError(f"{path} has no mesh object named {name!r}")
-            return obj
-        if len(meshes) != 1:
-            raise api.RigError(f"{path} has {len(meshes)} mesh objects; name one with --object")
-        return meshes[0]
+    suffix = path.suffix.lower()
+    if suffix == ".blend":
+        try:
+            bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+        except RuntimeError as exc:
+            raise api.RigError(f"cannot open {path} ({str(exc).strip()[:200]})") from None
+        return _pick_mesh(path, name)
+    # An empty file that keeps the preferences: factory settings would disable this add-on.
+    bpy.ops.wm.read_homefile(use_empty=True)
+    if suffix in BLENDER_IMPORTERS:
+        importer = getattr(bpy.ops.import_scene, BLENDER_IMPORTERS[suffix])
+        try:
+            importer(filepath=str(path))
+        except RuntimeError as exc:
+            raise api.RigError(f"cannot read {path} ({str(exc).strip()[:200]})") from None
+        return _pick_mesh(path, name)
     import trimesh
 
     try:
@@ -62,7 +89,6 @@ def _load_mesh_object(path: Path, name: str | None) -> bpy.types.Object:
         raise api.RigError(f"cannot read {path} as a mesh ({exc})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise api.RigError(f"{path} holds no triangle mesh")
-    bpy.ops.wm.read_factory_settings(use_empty=True)
     return api.new_mesh_object(bpy.context.scene.collection, path.stem, mesh.vertices, mesh.faces)
 
 

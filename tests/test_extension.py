@@ -60,3 +60,90 @@ def test_built_zip_installs_enables_and_rigs(tmp_path, fitted):
     assert out["disabled"] == [False, False] and out["enabled"] == [True, True]
     assert out["canor_core"].startswith(str(tmp_path / "blender_user"))  # from the bundled wheel
     assert out["rig"] == ["FINISHED"] and out["blobs"] == fitted[0].cfg.n_blobs
+
+
+CLI = r"""
+import contextlib, importlib, io, json, sys
+from pathlib import Path
+import bpy, addon_utils
+zip_path, checkpoint, work = sys.argv[1:4]
+work = Path(work)
+bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+api = importlib.import_module("bl_ext.user_default.canor.api")
+cli = importlib.import_module("bl_ext.user_default.canor.cli")
+import trimesh
+from training.toy import toy_rest
+mesh = toy_rest()
+for fmt in ("obj", "ply", "glb"):
+    mesh.export(str(work / f"toy.{fmt}"))
+for o in list(bpy.data.objects):
+    bpy.data.objects.remove(o)
+obj = api.new_mesh_object(bpy.context.scene.collection, "toy", mesh.vertices, mesh.faces)
+bpy.ops.wm.save_as_mainfile(filepath=str(work / "toy_scene.blend"))
+root = api.rig_object(obj, checkpoint)
+blob = next(c for c in root.children if c.canor.role == "BLOB")
+scene = bpy.context.scene
+for frame, dz in ((1, 0.0), (3, 0.1)):
+    blob.location.z += dz
+    blob.keyframe_insert("location", frame=frame)
+scene.frame_start, scene.frame_end = 1, 3
+poses = api.export_poses(scene, root, work / "poses.json")
+wrong = json.loads(Path(poses).read_text())
+for f in wrong["frames"]:
+    f["pose"] = {k: v[:-1] for k, v in f["pose"].items()}
+(work / "wrong.json").write_text(json.dumps(wrong))
+(work / "not_a_mesh.obj").write_text("this is not a mesh\n")
+(work / "corrupt.safetensors").write_bytes(b"\0" * 100)
+out = {}
+
+def run(name, mesh_file, model=checkpoint, poses_file=poses, extra=()):
+    err = io.StringIO()
+    folder = work / ("out_" + name)
+    with contextlib.redirect_stderr(err):
+        try:
+            rc = cli.main(["--mesh", str(mesh_file), "--model", str(model), "--poses", str(poses_file),
+                           "--out", str(folder), *extra])
+        except BaseException as exc:
+            rc = "raised " + type(exc).__name__ + ": " + str(exc)
+    written = sorted(p.name for p in folder.iterdir()) if folder.exists() else []
+    out[name] = {"rc": rc, "err": err.getvalue().strip().splitlines(), "written": written}
+
+run("obj", work / "toy.obj")
+run("ply", work / "toy.ply")
+run("glb", work / "toy.glb")
+run("blend", work / "toy_scene.blend", extra=("--object", "toy"))
+run("missing", work / "nothing.obj")
+run("not_a_mesh", work / "not_a_mesh.obj")
+run("wrong_blobs", work / "toy.obj", poses_file=work / "wrong.json")
+run("corrupt_model", work / "toy.obj", model=work / "corrupt.safetensors")
+print("RESULT " + json.dumps(out))
+"""
+
+
+def test_installed_cli_reposes_every_input_kind_and_refuses_bad_input(tmp_path, fitted):
+    """``canor_repose`` as a user runs it: from the installed zip, where ``canor_blender`` is
+    ``bl_ext.user_default.canor``, on mesh files Blender imports, trimesh reads, and .blend."""
+    from canor_core import save_checkpoint
+
+    dist = tmp_path / "dist"
+    subprocess.run([sys.executable, str(ROOT / "build.py"), "--deps", "none", "--out", str(dist)], check=True,
+                   capture_output=True)
+    (zip_path,) = dist.glob("canor-0.1.0-*.zip")
+    checkpoint = save_checkpoint(tmp_path / "toy.safetensors", fitted[0], {})
+    work = tmp_path / "work"
+    work.mkdir()
+    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user"), "PYTHONPATH": str(ROOT)}
+    run = subprocess.run([sys.executable, "-c", CLI, str(zip_path), str(checkpoint), str(work)], env=env,
+                         capture_output=True, text=True, cwd=tmp_path, timeout=900)
+    lines = [ln for ln in run.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert run.returncode == 0 and lines, run.stdout[-2000:] + run.stderr[-2000:]
+    out = json.loads(lines[-1][len("RESULT "):])
+    for kind, stem in (("obj", "toy"), ("ply", "toy"), ("glb", "toy"), ("blend", "toy_scene")):
+        assert out[kind]["rc"] == 0, (kind, out[kind])
+        assert f"{stem}_canor.blend" in out[kind]["written"] and any(n.endswith(".pc2") for n in out[kind]["written"])
+    for kind, message in (("missing", "mesh file not found"), ("not_a_mesh", "no triangle mesh"),
+                          ("wrong_blobs", "blobs"), ("corrupt_model", "corrupt.safetensors")):
+        assert out[kind]["rc"] == 1, (kind, out[kind])
+        assert len(out[kind]["err"]) == 1 and out[kind]["err"][0].startswith("canor_repose: error:"), out[kind]
+        assert message in out[kind]["err"][0], out[kind]
+        assert out[kind]["written"] == [], out[kind]  # nothing written on bad input
