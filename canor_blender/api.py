@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import colorsys
 import json
+import math
 import os
 import uuid
 from collections.abc import Callable, Iterator
@@ -140,7 +141,11 @@ def read_pose(root: bpy.types.Object, blobs: list[bpy.types.Object] | None = Non
     to_root = root.matrix_world.inverted_safe()
     loc, rot, scale = [], [], []
     for b in blobs:
-        t, q, s = (to_root @ b.matrix_world).decompose()
+        m = to_root @ b.matrix_world
+        if not all(math.isfinite(v) for row in m for v in row):
+            raise RigError(f"empty '{b.name}' has a non-finite transform (a driver or constraint gave NaN "
+                           "or infinity); fix it before baking")
+        t, q, s = m.decompose()  # a parent's shear is dropped: the nearest location/rotation/scale
         loc.append(tuple(t))
         rot.append(tuple(q))  # (w, x, y, z)
         scale.append(tuple(si / max(r, 1e-12) for si, r in zip(s, b.canor.rest_scale, strict=True)))
@@ -330,7 +335,10 @@ def _blend_path(path: Path) -> str:
 def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int, frame_end: int,
                mode: str = "KEEP", resolution: int = 128) -> Iterator[int]:
     """The bake as a generator: yields after each decoded frame (the count so far), then
-    writes the cache atomically and wires it up. Closing it early writes nothing (cancel)."""
+    writes the cache atomically and wires it up. Closing it early writes nothing (cancel);
+    an error (one line naming the frame) leaves the previous cache as it was."""
+    from canor_core import InputError
+
     if frame_end < frame_start:
         raise RigError(f"frame range {frame_start}..{frame_end} is empty")
     if mode not in {"KEEP", "REMESH"}:
@@ -348,8 +356,11 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
     try:
         for i, f in enumerate(frames):
             scene.frame_set(f)
-            pose = read_pose(root, blobs, update=False)
-            results.append(move(pose) if mode == "KEEP" else rigger.repose(rig, pose, resolution=resolution))
+            try:
+                pose = read_pose(root, blobs, update=False)
+                results.append(move(pose) if mode == "KEEP" else rigger.repose(rig, pose, resolution=resolution))
+            except (RigError, InputError) as exc:  # the previous cache stays as it was
+                raise RigError(f"frame {f}: {exc}") from None
             yield i + 1
     finally:
         scene.frame_set(current)

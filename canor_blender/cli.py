@@ -1,8 +1,8 @@
 """Batch re-posing: ``blender -b -c canor_repose ...``, or ``main([...])`` of this module
 (``bl_ext.<repo>.canor.cli`` once the extension is installed, ``canor_blender.cli`` in a checkout).
 
-Takes a mesh file (glTF / FBX through Blender's importers, anything else trimesh reads) or a .blend, a model, and a poses file (the JSON
-the add-on's "Export poses" writes); rigs the mesh, keyframes the blob empties from the
+Takes a mesh file (glTF / FBX through Blender's importers, anything else trimesh reads) or a
+.blend, a model, and a poses file (the JSON the add-on's "Export poses" writes); rigs the mesh, keyframes the blob empties from the
 poses, bakes, and writes a .blend with the animation and its cache, and optionally one mesh
 file per frame. Exit code 0 on success; 1 with a one-line reason on bad input.
 

@@ -30,6 +30,16 @@ from .model import CanorModel
 MAX_INPUT_POINTS = 50_000_000  # vertices or points; more is not a mesh an artist rigs
 MAX_ABS_COORD = 1e8  # beyond this, float32 coordinates have lost the shape's detail
 RIG_FORMAT_VERSION = 1
+# What a blob's transform may do (README: "What each transform of an empty does").
+# Scale multiplies the rest radius. Below MIN_SCALE the kernel is thinner than a 128³ meshing
+# cell for a typical blob (0.05 × 0.12 < 2/128 × 0.75) and the part is as good as gone, while
+# exp(−|local / s|²) and γ(local / s) stay finite; above MAX_SCALE a blob already covers a
+# whole shape of longest side 1 (10 × 0.12 radius): more only spreads one part over the others.
+MIN_SCALE, MAX_SCALE = 0.05, 10.0
+# A blob's centre farther than MAX_REACH (normalized units: shape lengths) from the rest
+# shape's centre is pulled back to that distance (per axis); the decoder sees ±0.75 only, so
+# farther is only a skinning target thrown away, never a shape.
+MAX_REACH = 3.0
 
 ShapeInput = trimesh.Trimesh | np.ndarray | tuple
 
@@ -73,13 +83,34 @@ class Pose:
         self.location = _finite_array(self.location, "pose location", (-1, 3))
         K = self.location.shape[0]
         self.rotation = _finite_array(self.rotation, "pose rotation", (K, 4))
+        self.scale = np.ones((K, 3)) if self.scale is None else _finite_array(self.scale, "pose scale", (K, 3))
+        self.validate()
+
+    def validate(self) -> Pose:
+        """Check the pose as it is now (it may have been edited since construction); the
+        rotation is renormalized in place. Non-finite values and zero quaternions are refused
+        with the blob's index; every finite scale is accepted (``effective_scale``)."""
+        K = self.location.shape[0] if np.ndim(self.location) == 2 else -1
+        for name, width in (("location", 3), ("rotation", 4), ("scale", 3)):
+            value = np.asarray(getattr(self, name), dtype=np.float64)
+            if value.shape != (K, width):
+                raise InputError(f"pose {name} has shape {value.shape}, expected ({K}, {width})")
+            bad = ~np.isfinite(value).all(1)
+            if bad.any():
+                raise InputError(f"pose {name} of blob {int(np.argmax(bad))} is not finite "
+                                 f"({value[bad][0].tolist()}); {int(bad.sum())} blob(s) affected")
+            setattr(self, name, value)
         norms = np.linalg.norm(self.rotation, axis=1, keepdims=True)
         if np.any(norms < 1e-8):
-            raise InputError("pose rotation contains a zero quaternion")
+            raise InputError(f"pose rotation of blob {int(np.argmax(norms[:, 0] < 1e-8))} is a zero quaternion")
         self.rotation = self.rotation / norms
-        self.scale = np.ones((K, 3)) if self.scale is None else _finite_array(self.scale, "pose scale", (K, 3))
-        if np.any(self.scale <= 0):
-            raise InputError("pose scale must be positive on every axis")
+        return self
+
+    def effective_scale(self) -> np.ndarray:
+        """The radius multipliers the model uses: a mirror (negative scale) acts as its
+        unmirrored size (a blob is a symmetric ellipsoid and cannot reflect a part), and
+        the size is clamped to [MIN_SCALE, MAX_SCALE]. Shapes: -> (K, 3)"""
+        return np.clip(np.abs(self.scale), MIN_SCALE, MAX_SCALE)
 
     @property
     def n_blobs(self) -> int:
@@ -187,6 +218,9 @@ def surface_samples(shape: ShapeInput, n: int, seed: int) -> np.ndarray:
         raise InputError(f"the shape has {vertices.shape[0]:,} points; more than {MAX_INPUT_POINTS:,} "
                          "is not supported (decimate it first)")
     vertices = _finite_array(vertices, "the shape's vertices", (-1, 3))
+    if vertices.shape[0] < 64 and len(np.unique(vertices, axis=0)) < 4:
+        raise InputError(f"the shape has only {len(np.unique(vertices, axis=0))} distinct points; "
+                         "a rig needs a surface (or a point cloud of at least 4 points)")
     if np.abs(vertices).max() > MAX_ABS_COORD:
         raise InputError(f"the shape's coordinates reach {np.abs(vertices).max():.3g}; "
                          f"beyond {MAX_ABS_COORD:.0e} they are not a usable mesh (check the units)")
@@ -305,12 +339,14 @@ class Rigger:
         blobs = rig.blobs.to(self.device)
         if pose is None:
             return blobs
+        pose.validate()  # a Pose may have been edited since it was made
         if pose.n_blobs != rig.n_blobs:
             raise InputError(f"the pose has {pose.n_blobs} blobs, the rig {rig.n_blobs}")
         n = rig.normalization
-        x = torch.as_tensor(n.to_normalized(pose.location), dtype=torch.float32, device=self.device)[None]
+        location = np.clip(n.to_normalized(pose.location), -MAX_REACH, MAX_REACH)
+        x = torch.as_tensor(location, dtype=torch.float32, device=self.device)[None]
         r = torch.as_tensor(pose.rotation, dtype=torch.float32, device=self.device)[None]
-        scale = torch.as_tensor(pose.scale, dtype=torch.float32, device=self.device)[None]  # (1, K, 3)
+        scale = torch.as_tensor(pose.effective_scale(), dtype=torch.float32, device=self.device)[None]  # (1, K, 3)
         if blobs.s.shape[-1] == 1:
             scale = scale.log().mean(-1, keepdim=True).exp()  # geometric mean, (1, K, 1)
         return Blobs(x=x, r=r, s=blobs.s * scale, o=blobs.o, f=blobs.f)
@@ -379,7 +415,10 @@ class Rigger:
         @torch.no_grad()
         def repose_vertices(pose: Pose | None) -> np.ndarray:
             posed = self.posed_blobs(rig, pose)
-            return norm.to_object(track(posed, decoded(posed) if track.iterations else None))
+            out = norm.to_object(track(posed, decoded(posed) if track.iterations else None))
+            if not np.isfinite(out).all():  # never hand a cache a NaN (the pose was validated)
+                raise InputError(f"re-posing gave {int((~np.isfinite(out).all(1)).sum())} non-finite vertices")
+            return out
 
         return repose_vertices
 
