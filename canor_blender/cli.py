@@ -2,9 +2,10 @@
 (``bl_ext.<repo>.canor.cli`` once the extension is installed, ``canor_blender.cli`` in a checkout).
 
 Takes a mesh file (glTF / FBX through Blender's importers, anything else trimesh reads) or a
-.blend, a model, and a poses file (the JSON the add-on's "Export poses" writes); rigs the mesh, keyframes the blob empties from the
-poses, bakes, and writes a .blend with the animation and its cache, and optionally one mesh
-file per frame. Exit code 0 on success; 1 with a one-line reason on bad input.
+.blend, a model, and a poses file (the JSON the add-on's "Export poses" writes); rigs the
+mesh, keyframes the blob empties from the poses, bakes, and writes a .blend with the
+animation and its cache, and optionally one mesh file per frame. Exit code 0 on success; 1
+with a one-line reason on bad input.
 
 Note: it replaces the open Blender file (it opens the input or starts from an empty scene).
 """
