@@ -18,7 +18,7 @@ import numpy as np
 from . import api
 
 DELAY = 0.15  # seconds of quiet before a decode starts
-_state = {"due": None, "root": None, "job": None}
+_state = {"due": None, "root": None, "job": None, "message": None}
 
 
 def _preview_object(root: bpy.types.Object) -> bpy.types.Object:
@@ -62,8 +62,11 @@ def _tick() -> float | None:
             return 0.05
         _state["job"] = None
         root = bpy.data.objects.get(job["root"])
-        if root is not None and "mesh" in job:
+        if "error" in job:
+            _message(job["error"])
+        elif root is not None and "mesh" in job:
             _show(root, *job["mesh"])
+            _message(None)
     due = _state["due"]
     if due is None:
         return None
@@ -73,22 +76,40 @@ def _tick() -> float | None:
     root = bpy.data.objects.get(_state["root"] or "")
     if root is None:
         return None
+    from canor_core import CanorError
+
     try:
         rigger, rig = api.load_rig(root)
         pose = api.read_pose(root)  # bpy data is read here, on the main thread
-    except api.RigError:
+    except (api.RigError, CanorError) as exc:
+        _message(str(exc))
         return None
     job = {"root": root.name}
     res = bpy.context.scene.canor.preview_resolution
 
     def work():
-        mesh = rigger.repose(rig, pose, resolution=res)
+        try:
+            mesh = rigger.repose(rig, pose, resolution=res)
+        except CanorError as exc:  # shown on the main thread; the preview keeps its last mesh
+            job["error"] = str(exc)
+            return
         job["mesh"] = (np.asarray(mesh.vertices), np.asarray(mesh.faces))
 
     job["thread"] = threading.Thread(target=work, daemon=True)
     job["thread"].start()
     _state["job"] = job
     return 0.05
+
+
+def _message(text: str | None) -> None:
+    """Show why the preview did not update in the status bar (None clears it); kept in
+    ``_state["message"]`` for scripts and tests, where there is no status bar."""
+    _state["message"] = text
+    workspace = getattr(bpy.context, "workspace", None)
+    if workspace is not None:
+        workspace.status_text_set(f"CANOR preview: {text}" if text else None)
+    elif text:
+        print(f"[canor] preview: {text}")
 
 
 def _schedule(root: bpy.types.Object) -> None:

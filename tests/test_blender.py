@@ -301,3 +301,48 @@ def test_live_preview_decodes_in_a_worker_and_shows_on_the_main_thread(scene, ch
     assert len(shown.data.polygons) > 10 and preview._state["job"] is None
     preview.detach()
     preview.attach()
+
+
+def test_zero_and_mirrored_scale_keyframes_bake_finite_meshes(scene, checkpoint, tmp_path):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    zero, mirror = api.blobs_of(root)[:2]
+    for blob, value in ((zero, (0.0, 0.0, 0.0)), (mirror, (-1.0, 1.0, 1.0))):
+        rest = tuple(blob.scale)
+        blob.keyframe_insert("scale", frame=1)
+        blob.scale = tuple(r * v for r, v in zip(rest, value, strict=True))
+        blob.keyframe_insert("scale", frame=3)
+    path = api.bake(sc, root, mode="KEEP")
+    frames = cache.read_pc2(path)[0]
+    assert frames.shape[0] == 3 and np.isfinite(frames).all()
+    assert not np.allclose(frames[0], frames[2])  # the zeroed part did shrink
+
+
+def test_a_nan_scale_stops_the_bake_naming_frame_and_empty_and_keeps_the_old_cache(scene, checkpoint, tmp_path):
+    import time
+
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    path = api.bake(sc, root, mode="KEEP")
+    before = path.read_bytes()
+    blob = api.blobs_of(root)[2]
+    blob.keyframe_insert("scale", frame=1)
+    blob.scale = (float("nan"), 1.0, 1.0)  # what a broken driver gives
+    blob.keyframe_insert("scale", frame=3)
+    with pytest.raises(api.RigError) as info:
+        api.bake(sc, root, mode="KEEP")
+    message = str(info.value)
+    assert "\n" not in message and "frame 2:" in message and blob.name in message  # NaN from frame 2 on
+    assert path.read_bytes() == before and len(list(tmp_path.glob("*.pc2"))) == 1
+    # The live preview says why in the status bar and keeps running.
+    sc.frame_set(3)
+    preview._schedule(root)
+    preview._state["due"] = time.monotonic()
+    assert preview._tick() is None and blob.name in preview._state["message"]
+    sc.frame_set(1)
+    preview._schedule(root)
+    preview._state["due"] = time.monotonic()
+    deadline = time.monotonic() + 60
+    while preview._tick() is not None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert preview._state["message"] is None and any(c.canor.role == "PREVIEW" for c in root.children)
