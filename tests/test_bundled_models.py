@@ -35,6 +35,8 @@ def test_bundled_model_card_matches_its_weights(name):
     on_card, fresh = reevaluate(MODELS_DIR, name, n_sequences=2)  # the procedural splits hold one
     for seq, methods in fresh.items():
         for method, metrics in methods.items():
+            if method not in on_card[seq]:  # a column added since the card was written
+                continue
             for key in ("iou", "cd_l1", "cd_l2"):
                 assert np.isclose(metrics[key], on_card[seq][method][key], rtol=0.02, atol=2e-3), (seq, method, key)
 

@@ -34,11 +34,12 @@ def test_evaluation_protocol_runs_and_reports_every_method(model):
     assert len(sequences) == 1 and len(sequences[0].frames) == 3
     result = evaluate(Rigger(model), sequences, max_targets=2, resolution=32, log=lambda *a: None)
     row = result["sequences"][sequences[0].name]
-    for method in ("canor", "source_unchanged", "blob_skinning"):
+    for method in ("canor", "source_unchanged", "blob_skinning", "keep_my_mesh"):
         assert row[method]["targets"] == 2
         assert 0 <= row[method]["iou"] <= 1 and row[method]["cd_l1"] >= row[method]["cd_l2"] >= 0
     # The laptop's lid moves: the unchanged source is a real but imperfect guess.
     assert 0.2 < row["source_unchanged"]["iou"] < 0.999
     table = markdown_table(result)
-    assert table.count("\n") == 4 and "**mean**" in table and "blob skinning IoU" in table
+    assert table.count("\n") == 4 and "**mean**" in table and "keep my mesh IoU" in table
+    assert 0 <= row["keep_my_mesh"]["folds"] < 0.01 and result["mean"]["keep_my_mesh"]["folds"] >= 0
     json.dumps(result)

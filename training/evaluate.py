@@ -9,6 +9,9 @@ are compared in the sequence's normalized space. Next to CANOR, on the same fram
 * **source unchanged**: the source shape itself (how much motion there is to recover);
 * **blob skinning**: the source mesh's vertices moved by the blobs' rigid motions blended
   with their normalized kernel weights (no decoder).
+* **keep my mesh**: what the add-on bakes by default, the source mesh re-posed vertex by vertex
+  by the tracker (blob skinning, then pulled onto the decoded surface); with it the number of
+  faces it turned over (normal more than 90° from skinning's), as a fraction of all faces.
 """
 
 from __future__ import annotations
@@ -34,7 +37,9 @@ from .geometry import winding_inside
 from .metrics import CHAMFER_POINTS, IOU_POINTS, chamfer, iou_points, volumetric_iou
 from .procedural import CATEGORIES, longest_test_sequences, split_identities
 
-METHODS = ("canor", "source_unchanged", "blob_skinning")
+METHODS = ("canor", "source_unchanged", "blob_skinning", "keep_my_mesh")
+METHOD_NAMES = {"canor": "CANOR", "source_unchanged": "source unchanged", "blob_skinning": "blob skinning",
+                "keep_my_mesh": "keep my mesh"}
 METRICS = ("iou", "cd_l1", "cd_l2")
 
 
@@ -129,6 +134,7 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
     src_inside = source.inside(probe_obj)
     src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))
     rest_verts = norm.to_normalized(source.mesh.vertices)
+    track = rigger.tracker(rig, source.mesh.vertices, source.mesh.faces)  # as the add-on bakes
     targets = list(range(1, len(seq.frames)))
     if max_targets and len(targets) > max_targets:
         targets = sorted(set(np.linspace(1, len(seq.frames) - 1, max_targets).round().astype(int).tolist()))
@@ -149,8 +155,20 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         skinned_surface = surface_samples(skinned, CHAMFER_POINTS, seed + 4)
         per_method["blob_skinning"].append(_scores(winding_inside(skinned, probe), skinned_surface, true_inside,
                                                    true_surface))
-    return {m: {k: float(np.mean([r[k] for r in rows])) for k in METRICS} | {"targets": len(rows)}
+        kept = trimesh.Trimesh(norm.to_normalized(track(pose)), source.mesh.faces, process=False)
+        per_method["keep_my_mesh"].append(_scores(winding_inside(kept, probe), surface_samples(kept, CHAMFER_POINTS,
+                                                  seed + 5), true_inside, true_surface)
+                                          | {"folds": _fold_fraction(kept, skinned)})
+    return {m: {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} | {"targets": len(rows)}
             for m, rows in per_method.items()}
+
+
+def _fold_fraction(mesh: trimesh.Trimesh, reference: trimesh.Trimesh) -> float:
+    """Faces whose normal turns more than 90° from the same face of ``reference``, as a fraction."""
+    def normals(m):
+        t = np.asarray(m.vertices)[np.asarray(m.faces)]
+        return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    return float(((normals(mesh) * normals(reference)).sum(1) < 0).mean()) if len(mesh.faces) else 0.0
 
 
 def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | None = None, resolution: int = 128,
@@ -162,7 +180,9 @@ def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | N
         rows[seq.name] = evaluate_sequence(rigger, seq, max_targets, resolution)
         log(f"[eval] {i}/{len(sequences)} {seq.name}: CANOR IoU {rows[seq.name]['canor']['iou']:.4f} "
             f"(unchanged {rows[seq.name]['source_unchanged']['iou']:.4f}) {time.perf_counter() - t0:.0f} s")
-    mean = {m: {k: float(np.mean([r[m][k] for r in rows.values()])) for k in METRICS} for m in METHODS}
+    methods = [m for m in METHODS if all(m in r for r in rows.values())]
+    mean = {m: {k: float(np.mean([r[m][k] for r in rows.values()])) for k in next(iter(rows.values()))[m]
+                if k != "targets"} for m in methods}
     return {"sequences": rows, "mean": mean, "protocol": {
         "source": "frame 0", "targets": f"later frames (at most {max_targets})" if max_targets else "all later frames",
         "iou_points": IOU_POINTS, "iou_cube": "[-1, 1]^3 normalized", "chamfer_points": CHAMFER_POINTS,
@@ -171,11 +191,11 @@ def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | N
 
 def markdown_table(result: dict) -> str:
     """Rows: each sequence, then the mean; columns: each method's IoU / CD-L1 / CD-L2."""
-    names = {"canor": "CANOR", "source_unchanged": "source unchanged", "blob_skinning": "blob skinning"}
-    head = "| sequence | " + " | ".join(f"{names[m]} IoU ↑ | CD-L1 ↓ | CD-L2 ↓" for m in METHODS) + " |"
-    lines = [head, "|" + "---|" * (1 + 3 * len(METHODS))]
+    methods = [m for m in METHODS if m in result["mean"]]  # cards of older runs lack keep my mesh
+    head = "| sequence | " + " | ".join(f"{METHOD_NAMES[m]} IoU ↑ | CD-L1 ↓ | CD-L2 ↓" for m in methods) + " |"
+    lines = [head, "|" + "---|" * (1 + 3 * len(methods))]
     for name, row in [*result["sequences"].items(), ("**mean**", result["mean"])]:
-        cells = [f"{row[m]['iou']:.3f} | {row[m]['cd_l1']:.4f} | {row[m]['cd_l2']:.4f}" for m in METHODS]
+        cells = [f"{row[m]['iou']:.3f} | {row[m]['cd_l1']:.4f} | {row[m]['cd_l2']:.4f}" for m in methods]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
