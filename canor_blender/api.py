@@ -129,6 +129,28 @@ def load_rig(root: bpy.types.Object):
     return rigger, rig
 
 
+def _finite_matrix(m) -> bool:
+    return all(math.isfinite(v) for row in m for v in row)
+
+
+def _world_matrix(b: bpy.types.Object) -> Matrix:
+    """The object's world matrix; when its own scale is zero on an axis (the matrix has lost
+    its rotation there), rebuilt from its transform channels with that axis at 1e-6, so the
+    rotation stays the empty's (constraints are not re-applied in that case)."""
+    if min(abs(v) for v in b.scale) >= 1e-6:
+        return b.matrix_world
+    if b.rotation_mode == "QUATERNION":
+        q = b.rotation_quaternion.normalized()
+    elif b.rotation_mode == "AXIS_ANGLE":
+        q = Quaternion(b.rotation_axis_angle[1:], b.rotation_axis_angle[0])
+    else:
+        q = b.rotation_euler.to_quaternion()
+    safe = Vector([v if abs(v) >= 1e-6 else 1e-6 for v in b.scale])
+    basis = Matrix.LocRotScale(b.location, q, safe)
+    parent = b.parent.matrix_world @ b.matrix_parent_inverse if b.parent else Matrix.Identity(4)
+    return parent @ basis
+
+
 def read_pose(root: bpy.types.Object, blobs: list[bpy.types.Object] | None = None, update: bool = True):
     """The blobs' current transforms relative to the root, as a ``canor_core.Pose``
     (object space of the mesh), with drivers and constraints applied. Call
@@ -138,13 +160,19 @@ def read_pose(root: bpy.types.Object, blobs: list[bpy.types.Object] | None = Non
     blobs = blobs_of(root) if blobs is None else blobs
     if update:
         bpy.context.view_layer.update()  # matrix_world of edited objects is stale until then
+    if not _finite_matrix(root.matrix_world):
+        raise RigError(f"rig root '{root.name}' has a non-finite transform; fix it before baking")
     to_root = root.matrix_world.inverted_safe()
     loc, rot, scale = [], [], []
     for b in blobs:
-        m = to_root @ b.matrix_world
-        if not all(math.isfinite(v) for row in m for v in row):
+        m = to_root @ _world_matrix(b)
+        if not _finite_matrix(m):
             raise RigError(f"empty '{b.name}' has a non-finite transform (a driver or constraint gave NaN "
                            "or infinity); fix it before baking")
+        # The empty's own mirror is undone before decomposing, so the rotation is the empty's
+        # (decompose would fold a mirror into a 180° turn and flip the part over); the rig
+        # reads a mirror as the unmirrored size (canor_core.Pose.effective_scale).
+        m = m @ Matrix.Diagonal((*(-1.0 if v < 0 else 1.0 for v in b.scale), 1.0))
         t, q, s = m.decompose()  # a parent's shear is dropped: the nearest location/rotation/scale
         loc.append(tuple(t))
         rot.append(tuple(q))  # (w, x, y, z)

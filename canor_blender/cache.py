@@ -70,7 +70,10 @@ def atomic_path(path: str | os.PathLike):
     try:
         yield tmp
         if os.path.exists(tmp):
-            os.chmod(tmp, 0o666 & ~_current_umask())
+            try:
+                os.chmod(tmp, 0o666 & ~_current_umask())
+            except OSError:  # a file system without Unix modes (SMB, some NFS): keep what it gave
+                pass
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -66,7 +66,8 @@ def _tick() -> float | None:
             _message(job["error"])
         elif root is not None and "mesh" in job:
             _show(root, *job["mesh"])
-            _message(None)
+            if _state["message"] is not None:
+                _message(None)
     due = _state["due"]
     if due is None:
         return None
@@ -155,4 +156,6 @@ def detach() -> None:
             handlers.remove(fn)
     if bpy.app.timers.is_registered(_tick):
         bpy.app.timers.unregister(_tick)
+    if _state["message"] is not None:
+        _message(None)
     _state.update(due=None, root=None, job=None)

@@ -15,7 +15,7 @@ from .deform import carry_points, skinning_weights
 from .geometry import grid_points, positional_encoding
 from .voxelize import voxelize
 
-LOCAL_CHUNK = 16384  # queries per chunk on the local path: its distances are (chunk, N) floats
+LOCAL_BUDGET = 2 ** 24  # floats per (chunk, k, C) tensor of the local path (and (chunk, N) distances)
 
 LocalContext = tuple[torch.Tensor, torch.Tensor]  # carried source points (B, N, 3), their features (B, N, C)
 
@@ -177,7 +177,8 @@ class Decoder(nn.Module):
         kv = self.query_attn.context_kv(tokens)  # shared by every chunk
         local_kv = self.local.context_kv(local) if self.local is not None else None
         if local_kv is not None:
-            chunk = min(chunk, LOCAL_CHUNK)
+            per_query = queries.shape[0] * max(self.cfg.local_k * self.cfg.dim, local_kv[0].shape[1])
+            chunk = min(chunk, max(256, LOCAL_BUDGET // per_query))
         volume = self.token_volume(tokens)  # (B, C, R, R, R)
         out = []
         for start in range(0, queries.shape[1], chunk):

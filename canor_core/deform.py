@@ -96,17 +96,22 @@ def _edge_averaging(n_vertices: int, faces: np.ndarray | None) -> scipy.sparse.c
 
 
 def weld_vertices(vertices: np.ndarray, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
-    """Group vertices closer than about ``tolerance`` (on a grid of that step): each group
-    becomes one point, at the position of its first vertex.
+    """Group vertices closer than about ``tolerance`` (on a grid of that step; copies at one
+    position always fall together): each group becomes one point, at the position of its
+    first vertex, in first-occurrence order. ``tolerance`` 0 welds nothing.
 
     Shapes: vertices (V, 3) -> copies (V,) int64 (vertex -> point), points (W, 3)
     """
     vertices = np.asarray(vertices, np.float64)
-    if len(vertices) == 0:
-        return np.zeros(0, np.int64), vertices.reshape(0, 3)
+    if len(vertices) == 0 or not tolerance > 0:  # nothing to weld, or welding off
+        return np.arange(len(vertices), dtype=np.int64), vertices.reshape(-1, 3)
     key = np.floor(vertices / tolerance + 0.5).astype(np.int64)  # (V, 3)
     _, first, copies = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    return copies.reshape(-1).astype(np.int64), vertices[first]
+    # Points in first-occurrence order, so a mesh without copies keeps its own vertex order.
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return rank[copies.reshape(-1)].astype(np.int64), vertices[first[order]]
 
 
 class SurfaceTracker:
@@ -139,7 +144,7 @@ class SurfaceTracker:
             self.faces = torch.from_numpy(faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
                                                 & (faces[:, 0] != faces[:, 2])])
         self.weights = skinning_weights(self.points, self.rest, c)  # (W, K)
-        self.averaging = _edge_averaging(len(self.points), faces)
+        self.averaging = _edge_averaging(len(self.points), None if self.faces is None else self.faces.numpy())
         self.iterations, self.max_step, self.chunk = iterations, max_step, chunk
         self.smoothing, self.spread, self.motion_scale = smoothing, spread, motion_scale
         W = len(self.points)
@@ -203,21 +208,22 @@ class SurfaceTracker:
     def _unfold(self, skinned: torch.Tensor, correction: torch.Tensor, passes: int = 6) -> torch.Tensor:
         """The correction, halved at the corners of every face it turns more than 90° from the
         skinned face (a fold-over), until none is left; after ``passes`` halvings it is dropped
-        at such corners (which ends it: with no correction left the mesh is the skinned one)."""
+        at such corners, and if folds still remain the whole correction is (the skinned mesh)."""
         if self.faces is None or not len(self.faces):
             return correction
         def normals(p: torch.Tensor) -> torch.Tensor:
             t = p[self.faces]  # (F, 3, 3)
             return torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
         n_skin = normals(skinned)
-        for i in range(len(skinned) + passes):
+        for i in range(2 * passes):
             folded = (normals(skinned + correction) * n_skin).sum(-1) < 0  # (F,)
             if not folded.any():
-                break
+                return correction
             corners = torch.unique(self.faces[folded])
             correction = correction.clone()
             correction[corners] *= 0.5 if i < passes else 0.0
-        return correction
+        folded = (normals(skinned + correction) * n_skin).sum(-1) < 0
+        return correction if not folded.any() else torch.zeros_like(correction)  # skinning folds nothing new
 
     def set_rest_field(self, field: Callable[[torch.Tensor], torch.Tensor]) -> None:
         """The decoded surface of the rest pose. The rest mesh's own pull toward it (the

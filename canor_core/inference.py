@@ -90,7 +90,7 @@ class Pose:
         """Check the pose as it is now (it may have been edited since construction); the
         rotation is renormalized in place. Non-finite values and zero quaternions are refused
         with the blob's index; every finite scale is accepted (``effective_scale``)."""
-        K = self.location.shape[0] if np.ndim(self.location) == 2 else -1
+        K = np.shape(self.location)[0] if np.ndim(self.location) == 2 else -1
         for name, width in (("location", 3), ("rotation", 4), ("scale", 3)):
             value = np.asarray(getattr(self, name), dtype=np.float64)
             if value.shape != (K, width):

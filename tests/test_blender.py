@@ -346,3 +346,25 @@ def test_a_nan_scale_stops_the_bake_naming_frame_and_empty_and_keeps_the_old_cac
     while preview._tick() is not None and time.monotonic() < deadline:
         time.sleep(0.02)
     assert preview._state["message"] is None and any(c.canor.role == "PREVIEW" for c in root.children)
+
+
+def test_a_mirror_reads_as_the_unmirrored_empty_and_a_zero_axis_keeps_its_rotation(scene, checkpoint):
+    from mathutils import Quaternion
+
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    blob = api.blobs_of(root)[1]
+    rest = api.read_pose(root)
+    blob.scale = (-blob.scale[0], blob.scale[1], blob.scale[2])  # Blender's usual mirror
+    mirrored = api.read_pose(root)
+    assert np.allclose(mirrored.location, rest.location, atol=1e-6)
+    assert np.allclose(np.abs((mirrored.rotation * rest.rotation).sum(1)), 1.0, atol=1e-6)  # same rotation
+    assert np.allclose(mirrored.effective_scale(), rest.effective_scale(), atol=1e-6)
+    turn = Quaternion((0.0, 0.0, 1.0), 0.5)
+    blob.rotation_mode = "QUATERNION"
+    blob.rotation_quaternion = turn @ blob.matrix_basis.to_quaternion()
+    expected = api.read_pose(root).rotation[1]
+    blob.scale = (0.0, blob.scale[1], blob.scale[2])  # a slip of the S key on one axis
+    zeroed = api.read_pose(root)
+    assert abs(abs(np.dot(zeroed.rotation[1], expected)) - 1.0) < 1e-6
+    assert zeroed.effective_scale()[1, 0] == pytest.approx(0.05)

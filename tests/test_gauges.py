@@ -16,7 +16,7 @@ def test_union_box_iou_has_the_cubes_expectation_and_far_less_noise():
     b_box = np.array([[0.175, -0.125, -0.125], [0.425, 0.125, 0.125]])
     box, cube = [], []
     for seed in range(8):
-        p = union_box_points(a_box, b_box, 20_000, seed)
+        p = union_box_points(a_box, b_box, n=20_000, seed=seed)
         assert (p >= b_box[0] - 0.05 - 1e-12).all() and (p <= b_box[1] + 0.05 + 1e-12).all()
         box.append(volumetric_iou(inside(p, 0.1), inside(p, 0.125)))
         q = iou_points(20_000, seed)

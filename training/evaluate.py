@@ -159,8 +159,9 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         per_method["keep_my_mesh"].append(_scores(winding_inside(kept, probe), surface_samples(kept, CHAMFER_POINTS,
                                                   seed + 5), true_inside, true_surface)
                                           | {"folds": _fold_fraction(kept, skinned)})
-    return {m: {k: float(np.mean([r[k] for r in rows])) for k in rows[0]} | {"targets": len(rows)}
-            for m, rows in per_method.items()}
+    keys = {m: (rows[0] if rows else dict.fromkeys(METRICS)) for m, rows in per_method.items()}
+    return {m: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys[m]}
+            | {"targets": len(rows)} for m, rows in per_method.items()}
 
 
 def _fold_fraction(mesh: trimesh.Trimesh, reference: trimesh.Trimesh) -> float:
@@ -192,10 +193,14 @@ def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | N
 def markdown_table(result: dict) -> str:
     """Rows: each sequence, then the mean; columns: each method's IoU / CD-L1 / CD-L2."""
     methods = [m for m in METHODS if m in result["mean"]]  # cards of older runs lack keep my mesh
-    head = "| sequence | " + " | ".join(f"{METHOD_NAMES[m]} IoU ↑ | CD-L1 ↓ | CD-L2 ↓" for m in methods) + " |"
-    lines = [head, "|" + "---|" * (1 + 3 * len(methods))]
+    folds = "folds" in result["mean"].get("keep_my_mesh", {})
+    head = ("| sequence | " + " | ".join(f"{METHOD_NAMES[m]} IoU ↑ | CD-L1 ↓ | CD-L2 ↓" for m in methods)
+            + (" | folds ↓" if folds else "") + " |")
+    lines = [head, "|" + "---|" * (1 + 3 * len(methods) + folds)]
     for name, row in [*result["sequences"].items(), ("**mean**", result["mean"])]:
         cells = [f"{row[m]['iou']:.3f} | {row[m]['cd_l1']:.4f} | {row[m]['cd_l2']:.4f}" for m in methods]
+        if folds:
+            cells.append(f"{row['keep_my_mesh']['folds']:.4f}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

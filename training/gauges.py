@@ -10,8 +10,10 @@ For each procedural identity, its longest sequence: frame 0 is the source.
   protocol), next to the source left unchanged and blob skinning on the same points.
 
 The decoded occupancy is read directly (no meshing), and each IoU is estimated at points
-uniform in the union of both shapes' bounding boxes padded by 0.05 (DESIGN.md): the same
-expectation as in any box that holds both shapes, far lower variance than the cube.
+uniform in the union of the shapes' bounding boxes (truth, source, skinned mesh, and where the
+decoder puts occupancy on a 24³ lattice of its cube) padded by 0.05 normalized units
+(DESIGN.md): the same expectation as in any box that holds them all, far lower variance
+than the cube.
 """
 
 from __future__ import annotations
@@ -37,11 +39,21 @@ GAUGE_POINTS = 100_000
 BOX_PAD = 0.05
 
 
-def union_box_points(a: np.ndarray, b: np.ndarray, n: int, seed: int, pad: float = BOX_PAD) -> np.ndarray:
-    """Points uniform in the union of two point sets' bounding boxes, padded. Shapes: -> (n, 3)"""
-    both = np.concatenate([a, b])
+def union_box_points(*sets: np.ndarray, n: int, seed: int, pad: float = BOX_PAD) -> np.ndarray:
+    """Points uniform in the union of point sets' bounding boxes, padded by ``pad``.
+    Shapes: sets (Ni, 3) ... -> (n, 3)"""
+    both = np.concatenate([s for s in sets if len(s)])
     lo, hi = both.min(0) - pad, both.max(0) + pad
     return np.random.default_rng(seed).uniform(lo, hi, (n, 3))
+
+
+def _predicted_points(rigger: Rigger, rig, pose, res: int = 24) -> np.ndarray:
+    """Where the decoded shape is, on a coarse lattice over the decoder's cube (object space),
+    so that the IoU box also holds what the prediction adds (floaters, filled gaps)."""
+    h = rigger.cfg.half_extent
+    axis = np.linspace(-h, h, res)
+    lattice = rig.normalization.to_object(np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3))
+    return lattice[rigger.occupancy(rig, lattice, pose) > 0.5]
 
 
 def gauge_sequences(category: str, identities: list[int], max_frames: int | None = 16,
@@ -65,22 +77,26 @@ def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_poin
     norm = Normalization.of_points(np.asarray(source.mesh.vertices))
     rig = rigger.rig(source.mesh, seed=seed)
     src_v = np.asarray(source.mesh.vertices)
-    pts = union_box_points(src_v, src_v, n_points, seed)
+    pad = BOX_PAD * norm.extent  # BOX_PAD is in normalized units
+    pts = union_box_points(src_v, _predicted_points(rigger, rig, None), n=n_points, seed=seed, pad=pad)
     rest = volumetric_iou(rigger.occupancy(rig, pts) > 0.5, source.inside(pts))
     targets = sorted(set(np.linspace(1, len(seq.frames) - 1, n_targets).round().astype(int).tolist()))
     rows = []
     rest_verts = norm.to_normalized(src_v)
     for t in targets:
         target = seq.frames[t]
-        pts = union_box_points(src_v, np.asarray(target.mesh.vertices), n_points, seed + t)
-        truth = target.inside(pts)
         pose = rigger.pose_of(target.mesh, rig, seed=seed)
         skinned = norm.to_object(blob_skinning(rest_verts, rig.blobs, rigger.posed_blobs(rig, pose).to("cpu")))
+        pts = union_box_points(src_v, np.asarray(target.mesh.vertices), skinned, _predicted_points(rigger, rig, pose),
+                               n=n_points, seed=seed + t, pad=pad)
+        truth = target.inside(pts)
         rows.append({
             "repose": volumetric_iou(rigger.occupancy(rig, pts, pose) > 0.5, truth),
             "unchanged": volumetric_iou(source.inside(pts), truth),
             "skinning": volumetric_iou(winding_inside(trimesh.Trimesh(skinned, source.mesh.faces, process=False),
                                                       pts), truth)})
+    if not rows:
+        return {"rest": rest, "repose": float("nan"), "unchanged": float("nan"), "skinning": float("nan"), "targets": 0}
     return {"rest": rest, **{k: float(np.mean([r[k] for r in rows])) for k in rows[0]}, "targets": len(rows)}
 
 
@@ -113,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     if n_train is not None and any(i < n_train for i in args.held_out):
         print(f"error: the run trained on identities below {n_train}; --held-out must be >= {n_train}",
               file=sys.stderr)
+        return 2
+    if n_train is not None and any(not 0 <= i < n_train for i in args.seen):
+        print(f"error: --seen must name training identities, below {n_train}", file=sys.stderr)
         return 2
     result = {"checkpoint": args.checkpoint, "step": rigger.metadata.get("step")}
     for split, ids in (("held_out", args.held_out), ("seen", args.seen)):
