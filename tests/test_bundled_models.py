@@ -43,16 +43,22 @@ def test_bundled_model_card_matches_its_weights(name):
 
 @pytest.mark.parametrize("name", ["fish", "quadruped"])
 def test_model_reposes_a_test_shape_closer_than_leaving_it_unchanged(name):
-    """A shipped model re-poses the source of its first held-out test sequence (the fish
-    swimming, the quadruped walking) toward a later frame of the same identity: closer
-    (volumetric IoU) to that frame than the source left as it is. (Not yet on idle clips,
-    where the motion is smaller than the decoder's reconstruction error: see the cards.)"""
+    """A shipped model re-poses the source of the held-out test sequence that moves most (the
+    lowest source-unchanged IoU on its card: the fish swimming, the quadruped walking) toward
+    its last frame: closer (volumetric IoU) to that frame than the source left as it is. (Not
+    yet on idle clips, where the motion is smaller than the decoder's reconstruction error.)"""
+    import json
+
     from canor_core.inference import Normalization
     from training.evaluate import run_test_sequences
     from training.metrics import iou_points
 
+    card = json.loads((MODELS_DIR / f"{name}.json").read_text())["evaluation"]["sequences"]
+    names = list(card)
+    most = int(np.argmin([card[n]["source_unchanged"]["iou"] for n in names]))
     rigger = canor_core.load(name)
-    seq = run_test_sequences(rigger.metadata["train_config"], limit=1)[0]
+    seq = run_test_sequences(rigger.metadata["train_config"], limit=most + 1)[most]
+    assert seq.name == names[most]
     source, target = seq.frames[0], seq.frames[-1]
     norm = Normalization.of_points(np.asarray(source.mesh.vertices))
     probe = norm.to_object(iou_points(50_000, 0))

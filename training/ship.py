@@ -154,6 +154,19 @@ def hardware() -> str:
     return f"{device}, torch {torch.__version__}, Python {platform.python_version()}"
 
 
+def deviations(model_config: dict) -> str:
+    """The card's line naming where the model departs from the paper's architecture."""
+    out = []
+    if model_config.get("local_k"):
+        out.append(f"a local-detail path (`local_k` = {model_config['local_k']}: each occupancy query also attends "
+                   "to its nearest source points, carried to the pose by the blobs, with their point features; "
+                   "ablation in docs/experiments/2026-12-14-local-path.md)")
+    if model_config.get("augment_freqs") is not None:
+        out.append(f"{model_config['augment_freqs']} octaves of γ(local) in the augmented blob features "
+                   f"(the paper's encoding has {model_config.get('pe_freqs')})")
+    return f"* Deviations from the paper: {'; '.join(out)}.\n" if out else ""
+
+
 def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict], result: dict, sanity: dict,
                train_minutes: float, hardware: str) -> None:
     cfg = meta["train_config"]
@@ -207,7 +220,7 @@ Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list)
 {warm}
 * Training config (`training.train.TrainConfig`): `{json.dumps(cfg)}`
 * Model (`canor_core.CanorConfig`): `{model_cfg}`, {meta['parameters']} parameters, {total_steps} steps.
-* Data: {source}.
+{deviations(meta['model_config'])}* Data: {source}.
 {split_lines}
 * Training time: {train_minutes:.1f} min on {hardware}.
 
