@@ -189,7 +189,9 @@ def _finite_array(values: Any, what: str, shape: tuple[int, int]) -> np.ndarray:
         want = f"({'N' if shape[0] == -1 else shape[0]}, {shape[1]})"
         raise InputError(f"{what} has shape {array.shape}, expected {want}")
     if not np.all(np.isfinite(array)):
-        raise InputError(f"{what} contains NaN or infinite values")
+        bad = int((~np.isfinite(array).all(1)).sum())
+        raise InputError(f"{what} contains NaN or infinite values ({bad} of {array.shape[0]} rows); "
+                         "remove or fix them first")
     return array
 
 

@@ -74,7 +74,7 @@ def test_meshes_reduced_to_nothing_are_refused(setup):
     with pytest.raises(InputError, match="only 2 distinct points"):
         rigger.rig(np.array([[0.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0]]))
     bad = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [np.nan, 0, 0]])
-    with pytest.raises(InputError, match="NaN"):
+    with pytest.raises(InputError, match=r"NaN or infinite values \(1 of 4 rows\)"):
         rigger.rig((bad, np.array([[0, 1, 2], [1, 2, 3]])))
 
 
