@@ -137,8 +137,8 @@ def _world_matrix(b: bpy.types.Object) -> Matrix:
     """The object's world matrix; when its own scale is zero on an axis (the matrix has lost
     its rotation there), rebuilt from its transform channels with that axis at 1e-6, so the
     rotation stays the empty's (constraints are not re-applied in that case)."""
-    if min(abs(v) for v in b.scale) >= 1e-6:
-        return b.matrix_world
+    if not all(math.isfinite(v) for v in b.scale) or min(abs(v) for v in b.scale) >= 1e-6:
+        return b.matrix_world  # (a NaN scale must reach the finiteness check as it is)
     if b.rotation_mode == "QUATERNION":
         q = b.rotation_quaternion.normalized()
     elif b.rotation_mode == "AXIS_ANGLE":
