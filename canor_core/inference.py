@@ -220,9 +220,10 @@ def surface_samples(shape: ShapeInput, n: int, seed: int) -> np.ndarray:
         raise InputError(f"the shape has {vertices.shape[0]:,} points; more than {MAX_INPUT_POINTS:,} "
                          "is not supported (decimate it first)")
     vertices = _finite_array(vertices, "the shape's vertices", (-1, 3))
-    if vertices.shape[0] < 64 and len(np.unique(vertices, axis=0)) < 4:
-        raise InputError(f"the shape has only {len(np.unique(vertices, axis=0))} distinct points; "
-                         "a rig needs a surface (or a point cloud of at least 4 points)")
+    no_faces = faces is None or faces.size == 0
+    if no_faces and vertices.shape[0] < 64 and 1 < len(np.unique(vertices, axis=0)) < 4:
+        raise InputError(f"the shape is degenerate: only {len(np.unique(vertices, axis=0))} distinct points and "
+                         "no faces; a rig needs a surface (or a point cloud of at least 4 points)")
     if np.abs(vertices).max() > MAX_ABS_COORD:
         raise InputError(f"the shape's coordinates reach {np.abs(vertices).max():.3g}; "
                          f"beyond {MAX_ABS_COORD:.0e} they are not a usable mesh (check the units)")

@@ -121,8 +121,11 @@ def test_bad_poses_and_foreign_rigs_are_rejected(rigger, toy_mesh, cfg):
         rigger.repose(rig, Pose(np.zeros((2, 3)), np.tile([1.0, 0, 0, 0], (2, 1))))
     with pytest.raises(InputError, match="zero quaternion"):
         Pose(np.zeros((2, 3)), np.zeros((2, 4)))
-    with pytest.raises(InputError, match="positive"):
-        Pose(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [[1.0, 0.0, 1.0]])
+    # A zero or mirrored scale is a pose an animator makes: accepted, used clamped and unmirrored.
+    assert np.allclose(Pose(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [[-1.0, 0.0, 20.0]]).effective_scale(),
+                       [[1.0, 0.05, 10.0]])
+    with pytest.raises(InputError, match="pose scale contains NaN"):
+        Pose(np.zeros((1, 3)), [[1.0, 0, 0, 0]], [[1.0, np.nan, 1.0]])
     other = Rigger(rigger.model, model_id="another")
     with pytest.raises(InputError, match="rig the mesh again"):
         other.repose(rig)
