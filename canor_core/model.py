@@ -9,6 +9,7 @@ from .blobs import Blobs
 from .config import CanorConfig
 from .decoder import Decoder
 from .encoder import Encoder
+from .voxelize import blob_local_coords, blob_weights
 
 
 class CanorModel(nn.Module):
@@ -50,7 +51,14 @@ class CanorModel(nn.Module):
         decoded = self.decode(blobs, src["features"], source=(source, src["blobs"]))
         logits = self.occupancy(decoded["tokens"], queries, local=decoded["local"])
         return {"logits": logits, "grid_weights": decoded["grid_weights"], "blobs": blobs,
-                "source": src, "target": tgt}
+                "query_weights": self.blob_weight_sum(blobs, queries), "source": src, "target": tgt}
+
+    def blob_weight_sum(self, blobs: Blobs, points: torch.Tensor) -> torch.Tensor:
+        """Σ_j w_j(p), the summed blob kernels at arbitrary points (W_G of the grid, anywhere).
+
+        Shapes: blobs (B, K), points (B, P, 3) -> (B, P)"""
+        local = blob_local_coords(points, blobs.x, blobs.r, blobs.s)
+        return blob_weights(local, blobs.o, self.cfg.kernel_c).sum(-1)
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())

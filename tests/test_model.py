@@ -130,3 +130,33 @@ def test_local_path_reads_the_source_points_carried_by_the_blobs(cfg):
     out = model(src, src + shift, queries)
     out["logits"].sum().backward()
     assert model.decoder.local.offset[0].weight.grad.abs().sum() > 0
+
+
+def test_query_weights_are_the_grid_weights_anywhere(model, cfg):
+    """The cover term's W at the queries is the same kernel sum as W_G: at the grid cells the
+    two agree, and it moves with the radius (what gives the radius a gradient)."""
+    points = torch.rand(1, cfg.n_points, 3) - 0.5
+    grid = model.decoder.grid[None]  # (1, G, 3)
+    with torch.no_grad():
+        enc = model.encode(points)
+        out = model(points, points, grid)
+    assert torch.allclose(out["query_weights"], out["grid_weights"], atol=1e-6)
+    blobs = enc["blobs"]
+    wider = Blobs(x=blobs.x, r=blobs.r, s=blobs.s * 1.5, o=blobs.o, f=blobs.f)
+    near = blobs.x + 0.1  # (1, K, 3), points a blob's radius away from each centre
+    assert (model.blob_weight_sum(wider, near) > model.blob_weight_sum(blobs, near)).all()
+
+
+def test_cover_term_is_off_by_default_and_needs_the_radius():
+    from training.losses import canor_loss
+    occupancy = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
+    outputs = {"logits": torch.zeros(1, 4), "grid_weights": torch.ones(1, 8),
+               "query_weights": torch.tensor([[1.0, 1.0, 0.0, 0.0]])}
+    grid_occupancy = torch.ones(1, 8)
+    paper = canor_loss(outputs, occupancy, grid_occupancy, 0.1)
+    assert "cover" not in paper
+    matched = canor_loss(outputs, occupancy, grid_occupancy, 0.1, lambda_cover=0.5)
+    assert torch.isclose(matched["cover"], torch.tensor(0.0), atol=1e-6)
+    assert torch.isclose(matched["loss"], paper["loss"])
+    spread = dict(outputs, query_weights=torch.tensor([[1.0, 1.0, 0.8, 0.8]]))  # a kernel too wide
+    assert canor_loss(spread, occupancy, grid_occupancy, 0.1, lambda_cover=0.5)["loss"] > paper["loss"] + 0.05

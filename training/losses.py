@@ -22,8 +22,20 @@ def voxel_weight_loss(grid_weights: torch.Tensor, grid_occupancy: torch.Tensor) 
 
 
 def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Tensor,
-               lambda_vox: float) -> dict[str, torch.Tensor]:
-    """L = L_recon + λ_vox · L_vox, with the terms for logging."""
+               lambda_vox: float, lambda_cover: float = 0.0) -> dict[str, torch.Tensor]:
+    """L = L_recon + λ_vox · L_vox (+ λ_cover · L_cover), with the terms for logging.
+
+    L_cover (a deviation, off at 0) is L_vox's cosine taken at the training queries instead of
+    the 8³ grid cells: a grid cell is wider than a leg, so at the cells the blob kernels are
+    free to be any size; at near-surface queries a kernel wider than its part puts weight
+    outside the shape, so the term needs the right radius and centre for each part.
+    """
     recon = reconstruction_loss(outputs["logits"], occupancy)
     vox = voxel_weight_loss(outputs["grid_weights"], grid_occupancy)
-    return {"loss": recon + lambda_vox * vox, "recon": recon, "vox": vox}
+    terms = {"recon": recon, "vox": vox}
+    loss = recon + lambda_vox * vox
+    if lambda_cover:
+        cover = voxel_weight_loss(outputs["query_weights"], occupancy)
+        loss = loss + lambda_cover * cover
+        terms["cover"] = cover
+    return {"loss": loss, **terms}
