@@ -76,7 +76,7 @@ def new_mesh_object(collection: bpy.types.Collection, name: str, vertices: np.nd
 
 
 def rig_of(obj: bpy.types.Object | None) -> bpy.types.Object | None:
-    """The root of the rig an object belongs to (the root, a blob, the mesh or its remesh)."""
+    """The root of the rig an object belongs to (the root, a blob, the mesh, its remesh or armature)."""
     if obj is None:
         return None
     props = obj.canor
@@ -84,6 +84,8 @@ def rig_of(obj: bpy.types.Object | None) -> bpy.types.Object | None:
         return obj
     if props.role in {"BLOB", "REMESH", "PREVIEW"}:
         return obj.parent if obj.parent is not None and obj.parent.canor.role == "ROOT" else None
+    if props.role == "ARMATURE":
+        return props.rig_root if props.rig_root is not None and props.rig_root.canor.role == "ROOT" else None
     for o in bpy.data.objects:
         if o.canor.role == "ROOT" and o.canor.source == obj:
             return o
@@ -264,8 +266,11 @@ def set_pose(root: bpy.types.Object, pose, frame: int | None = None) -> None:
 
 
 def remove_rig(root: bpy.types.Object) -> None:
-    """Delete the rig, its cache modifier, constraint and remesh object; the mesh object is
+    """Delete the rig, its armature, cache modifier, constraint and remesh object; the mesh object is
     left exactly as before rigging. Cache files on disk are kept (they may be in use)."""
+    from .skeleton import remove_armature
+
+    remove_armature(root)
     source = root.canor.source
     if source is not None:
         for mod in [m for m in source.modifiers if m.name == CACHE_MODIFIER]:

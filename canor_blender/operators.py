@@ -3,13 +3,14 @@ Bake also runs modal with progress and Esc to cancel when invoked from the UI.
 
 (No ``from __future__ import annotations``: Blender reads operator property annotations.)"""
 
+import json
 import traceback
 
 import bpy
 from bpy.props import EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from . import api, preview
+from . import api, preview, skeleton
 
 
 def _fail(op, exc: Exception) -> set[str]:
@@ -215,5 +216,67 @@ class CANOR_OT_update_preview(_RigAction, bpy.types.Operator):
         preview.update(context.scene, root)
 
 
+class CANOR_OT_convert_armature(bpy.types.Operator):
+    """Make a standard armature from the rig: one bone per blob, weights fitted to the rig's
+    re-posing, the blobs' animation as bone keyframes (the mesh's data is not changed)"""
+
+    bl_idname = "canor.convert_armature"
+    bl_label = "Convert to armature"
+    bl_options = {"REGISTER", "UNDO"}
+
+    poses: IntProperty(name="Sample poses", default=32, min=4, max=512,
+                       description="random poses of the rig the weights are fitted to")
+
+    def execute(self, context):
+        wm = context.window_manager
+        try:
+            root = _active_rig(context)
+            wm.progress_begin(0, 100)
+            obj = skeleton.convert_to_armature(context.scene, root, n_poses=self.poses,
+                                               progress=lambda msg: context.workspace.status_text_set(f"CANOR: {msg}")
+                                               if context.workspace else print(f"CANOR: {msg}"))
+        except Exception as exc:  # noqa: BLE001 - nothing was changed
+            return _fail(self, exc)
+        finally:
+            wm.progress_end()
+            if context.workspace:
+                context.workspace.status_text_set(None)
+        fit = json.loads(obj["canor_fit"])
+        e = fit["errors"].get(fit["chosen"], {}) if fit.get("chosen") else {}
+        detail = f"; held-out vertex error mean {e['mean']:.3g}, 95th percentile {e['p95']:.3g}" if e else ""
+        self.report({"INFO"}, f"CANOR: armature '{obj.name}' with {fit['bones']} bones{detail}")
+        return {"FINISHED"}
+
+
+class CANOR_OT_remove_armature(_RigAction, bpy.types.Operator):
+    """Delete the armature made from the rig, its vertex groups and modifier; the rig's bake plays again"""
+
+    bl_idname = "canor.remove_armature"
+    bl_label = "Remove armature"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def act(self, context, root):
+        skeleton.remove_armature(root)
+
+
+class CANOR_OT_export_rigged(bpy.types.Operator, ExportHelper):
+    """Export the mesh with its armature, weights and animation (glTF binary or FBX)"""
+
+    bl_idname = "canor.export_rigged"
+    bl_label = "Export rigged mesh"
+    filename_ext = ".glb"
+    filter_glob: StringProperty(default="*.glb;*.fbx", options={"HIDDEN"})
+    check_extension = False  # .fbx is accepted too
+
+    def execute(self, context):
+        try:
+            path = skeleton.export_rigged(context.scene, _active_rig(context), self.filepath)
+        except Exception as exc:  # noqa: BLE001
+            return _fail(self, exc)
+        self.report({"INFO"}, f"CANOR: exported {path}")
+        return {"FINISHED"}
+
+
 CLASSES = (CANOR_OT_rig, CANOR_OT_reset_pose, CANOR_OT_remove_rig, CANOR_OT_bake, CANOR_OT_export_poses,
-           CANOR_OT_import_poses, CANOR_OT_update_preview)
+           CANOR_OT_import_poses, CANOR_OT_update_preview, CANOR_OT_convert_armature, CANOR_OT_remove_armature,
+           CANOR_OT_export_rigged)

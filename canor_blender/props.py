@@ -10,7 +10,8 @@ from . import models
 
 ROLES = [("NONE", "None", ""), ("ROOT", "Rig root", "the root empty of a CANOR rig"),
          ("BLOB", "Blob", "one blob of a CANOR rig"), ("REMESH", "Neural remesh", "a rig's decoded mesh"),
-         ("PREVIEW", "Preview", "a rig's live preview mesh")]
+         ("PREVIEW", "Preview", "a rig's live preview mesh"),
+         ("ARMATURE", "Armature", "a standard armature converted from a CANOR rig")]
 
 
 class CanorObject(bpy.types.PropertyGroup):
@@ -29,6 +30,10 @@ class CanorObject(bpy.types.PropertyGroup):
     rest_location: FloatVectorProperty(size=3)
     rest_rotation: FloatVectorProperty(size=4, default=(1.0, 0.0, 0.0, 0.0))
     rest_scale: FloatVectorProperty(size=3, default=(1.0, 1.0, 1.0))
+    # Armature only: the rig it was converted from, and what the conversion switched off on
+    # the mesh (JSON), so that removing the armature puts it back.
+    rig_root: PointerProperty(type=bpy.types.Object, description="the CANOR rig this armature was converted from")
+    restore_json: StringProperty()
 
 
 def _model_items(self, context):

@@ -2,7 +2,7 @@
 
 import bpy
 
-from . import api
+from . import api, skeleton
 
 
 class CANOR_PT_main(bpy.types.Panel):
@@ -40,6 +40,13 @@ class CANOR_PT_main(bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("canor.export_poses", icon="EXPORT")
         row.operator("canor.import_poses", icon="IMPORT")
+        box = layout.box()
+        if skeleton.armature_of(root) is None:
+            box.operator("canor.convert_armature", icon="ARMATURE_DATA")
+        else:
+            row = box.row(align=True)
+            row.operator("canor.export_rigged", icon="EXPORT")
+            row.operator("canor.remove_armature", icon="X")
 
 
 CLASSES = (CANOR_PT_main,)
