@@ -126,18 +126,22 @@ def _project_simplex(w: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 def _solve_simplex(G: np.ndarray, c: np.ndarray, w: np.ndarray, mask: np.ndarray,
-                   iterations: int = 300) -> np.ndarray:
+                   iterations: int = 300, tol: float = 1e-6) -> np.ndarray:
     """min ½ wᵀGw − cᵀw on the simplex (per row, entries off ``mask`` fixed at 0): accelerated
-    projected gradient, all rows at once. Shapes: G (V, C, C), c (V, C), w (V, C), mask (V, C)"""
+    projected gradient, all rows at once, until no weight moves by more than ``tol``.
+    Shapes: G (V, C, C), c (V, C), w (V, C), mask (V, C)"""
     L = np.linalg.eigvalsh(G)[:, -1:].clip(1e-12)  # (V, 1) step 1 / L
     w = _project_simplex(w, mask)
     y, t = w.copy(), 1.0
-    for _ in range(iterations):
-        grad = np.einsum("vij,vj->vi", G, y) - c
+    for i in range(iterations):
+        grad = (G @ y[..., None])[..., 0] - c
         w_next = _project_simplex(y - grad / L, mask)
         t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
         y = w_next + ((t - 1) / t_next) * (w_next - w)
+        done = i % 10 == 9 and np.abs(w_next - w).max() < tol
         w, t = w_next, t_next
+        if done:
+            break
     return w
 
 
