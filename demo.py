@@ -11,7 +11,11 @@ mode, PC2 + Mesh Cache modifier), and writes into ``--out``:
 * ``<mesh>_canor.blend``: the rig, its keyframes and the baked animation (open it in Blender);
 * ``<mesh>_<rig>.pc2``: the mesh cache; ``frames/*.obj``: the re-posed mesh at the keyframes;
 * ``poses.json``: the blob transforms per frame (``blender -b -c canor_repose --poses ...``);
-* ``strip.png``: the source and the re-posed keyframes side by side, rendered with Cycles.
+* ``strip.png``: the source and the re-posed keyframes side by side, rendered with Cycles;
+* with ``--armature``: the rig converted into a standard armature (``canor_blender.skeleton``),
+  ``armature_strip.png`` (the same keyframes played by the armature) and
+  ``bake_vs_armature.png`` (the bake above, the armature below), the rigged mesh exported
+  as ``<mesh>_armature.glb``.
 """
 
 from __future__ import annotations
@@ -64,8 +68,9 @@ def edit_blobs(root, api) -> None:
     print(f"[demo] edits: blob {low} lifted by {0.4 * height:.3f}, blob {high} turned 46°, blob {middle} x1.5")
 
 
-def render_strip(scene, obj, frames, path: Path, size: int = 240) -> None:
-    """Render the mesh object at each frame (Cycles, CPU) and put the images side by side."""
+def render_strip(scene, obj, frames, path: Path, size: int = 240) -> np.ndarray:
+    """Render the mesh object at each frame (Cycles, CPU) and put the images side by side.
+    -> the strip's pixels (size, size · frames, 4), bottom row first"""
     import bpy
 
     cam = bpy.data.objects.new("demo camera", bpy.data.cameras.new("demo camera"))
@@ -103,12 +108,21 @@ def render_strip(scene, obj, frames, path: Path, size: int = 240) -> None:
         bpy.data.images.remove(img)
         Path(scene.render.filepath).unlink()
     strip = np.concatenate(tiles, axis=1)  # (size, size * n, 4), bottom row first as Blender stores it
-    out = bpy.data.images.new("strip", strip.shape[1], strip.shape[0], alpha=True)
-    out.pixels[:] = strip.ravel()
-    out.filepath_raw, out.file_format = str(path), "PNG"
-    out.save()
+    save_png(strip, path)
     for o in (cam, empty, sun):
         bpy.data.objects.remove(o)
+    return strip
+
+
+def save_png(pixels: np.ndarray, path: Path) -> None:
+    """Write RGBA float pixels (bottom row first, as Blender stores images) as a PNG."""
+    import bpy
+
+    out = bpy.data.images.new(path.stem, pixels.shape[1], pixels.shape[0], alpha=True)
+    out.pixels[:] = pixels.ravel()
+    out.filepath_raw, out.file_format = str(path), "PNG"
+    out.save()
+    bpy.data.images.remove(out)
 
 
 def main(argv=None) -> int:
@@ -117,6 +131,8 @@ def main(argv=None) -> int:
     parser.add_argument("--mesh", help="mesh file to re-pose (default: the model's bundled sample)")
     parser.add_argument("--out", default="out/demo")
     parser.add_argument("--no-render", action="store_true", help="skip the PNG strip")
+    parser.add_argument("--armature", action="store_true",
+                        help="also convert the rig into an armature, render it and export a .glb")
     args = parser.parse_args(argv)
     try:
         import bpy
@@ -157,10 +173,23 @@ def main(argv=None) -> int:
         raise SystemExit(f"error: {exc}") from None
     bpy.ops.wm.save_mainfile()
     canor_blender.cli.write_frame_meshes(scene, obj, list(KEYFRAMES), out / "frames", "obj")
-    if not args.no_render:
-        render_strip(scene, obj, KEYFRAMES, out / "strip.png")
+    strip = None if args.no_render else render_strip(scene, obj, KEYFRAMES, out / "strip.png")
+    if args.armature:
+        from canor_blender import skeleton
+
+        try:
+            skeleton.convert_to_armature(scene, root)
+            skeleton.export_rigged(scene, root, out / f"{name}_armature.glb")
+        except api.RigError as exc:
+            raise SystemExit(f"error: {exc}") from None
+        bpy.ops.wm.save_mainfile()
+        if strip is not None:
+            below = render_strip(scene, obj, KEYFRAMES, out / "armature_strip.png")
+            save_png(np.concatenate([below, strip], axis=0), out / "bake_vs_armature.png")  # bake on top
     print(f"[demo] wrote {out / (name + '_canor.blend')}, {cache.name}, frames/, poses.json"
-          f"{'' if args.no_render else ', strip.png'} in {time.perf_counter() - t0:.0f} s")
+          f"{'' if args.no_render else ', strip.png'}"
+          f"{(', ' + name + '_armature.glb' + ('' if args.no_render else ', bake_vs_armature.png')) if args.armature else ''}"
+          f" in {time.perf_counter() - t0:.0f} s")
     return 0
 
 
