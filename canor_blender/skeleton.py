@@ -297,7 +297,7 @@ def export_rigged(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os
                 if not hasattr(bpy.ops.export_scene, "fbx"):
                     raise api.RigError("Blender's FBX exporter is not enabled; enable 'FBX format' or export .glb")
                 result = bpy.ops.export_scene.fbx(filepath=tmp, use_selection=True, add_leaf_bones=False,
-                                                  bake_anim=True, bake_anim_use_all_actions=False,
+                                                  bake_anim=True, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False,
                                                   object_types={"ARMATURE", "MESH"})
             else:
                 result = bpy.ops.export_scene.gltf(

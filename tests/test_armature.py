@@ -241,6 +241,7 @@ def test_exported_gltf_reimports_with_its_skin_and_animation(tmp_path, checkpoin
     with pytest.raises(api.RigError, match=r"\.glb or \.fbx"):
         skeleton.export_rigged(sc, root, tmp_path / "rigged.obj")
     path = skeleton.export_rigged(sc, root, tmp_path / "rigged.glb")
+    fbx = skeleton.export_rigged(sc, root, tmp_path / "rigged.fbx")
     assert obj.parent is None and path.stat().st_size > 0  # the export-time parenting is undone
     assert not list(tmp_path.glob(".*partial*"))
 
@@ -262,6 +263,11 @@ def test_exported_gltf_reimports_with_its_skin_and_animation(tmp_path, checkpoin
     from scipy.spatial import cKDTree
 
     assert cKDTree(posed).query(got)[0].max() < 1e-3 * np.ptp(posed, 0).max()
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.fbx(filepath=str(fbx))
+    arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+    assert len(arms) == 1 and len(arms[0].data.bones) == n_bones and arms[0].animation_data.action is not None
 
 
 @pytest.mark.skipif(not (CHARACTERS / "Witch.glb").exists(), reason="shared data not present")

@@ -67,6 +67,21 @@ def test_demo_reposes_the_sample_into_an_animation(shipped, tmp_path):
     assert pixels[..., :3].std() > 0.05  # something was rendered, not a blank strip
 
 
+def test_demo_converts_to_an_armature_and_exports_it(shipped, tmp_path):
+    pytest.importorskip("bpy")
+    sys.path.insert(0, str(ROOT))
+    import demo
+
+    out = tmp_path / "demo"
+    assert demo.main(["--model", str(shipped / "toy.safetensors"), "--out", str(out), "--no-render",
+                      "--armature"]) == 0
+    import bpy
+
+    bpy.ops.wm.open_mainfile(filepath=str(out / "toy_canor.blend"))  # saved with its armature
+    assert [o.canor.role for o in bpy.data.objects if o.type == "ARMATURE"] == ["ARMATURE"]
+    assert (out / "toy_armature.glb").stat().st_size > 0
+
+
 class _GluedRigger:
     """A stand-in rigger whose blobs sit on fixed points of the parts (``glued``) or stay at
     their rest places (not glued), so blob sanity's answers are known."""
