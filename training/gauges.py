@@ -31,7 +31,7 @@ from canor_core.deform import blob_skinning
 from canor_core.inference import Normalization
 
 from .evaluate import EvalSequence, procedural_frame
-from .geometry import winding_inside
+from .geometry import nearest_parts, winding_inside
 from .metrics import volumetric_iou
 from .procedural import CATEGORIES
 
@@ -80,6 +80,12 @@ def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_poin
     pad = BOX_PAD * norm.extent  # BOX_PAD is in normalized units
     pts = union_box_points(src_v, _predicted_points(rigger, rig, None), n=n_points, seed=seed, pad=pad)
     rest = volumetric_iou(rigger.occupancy(rig, pts) > 0.5, source.inside(pts))
+    radii = rig.blobs.to_numpy()["s"][0].astype(np.float64).ravel()  # normalized units
+    blob_info = {"radius_min": float(radii.min()), "radius_median": float(np.median(radii)),
+                 "radius_max": float(radii.max())}
+    if source.parts is not None:  # which parts hold a blob at rest (a blob centre nearest to it)
+        held = set(nearest_parts(rig.rest_pose().location, source.parts.segments).tolist())
+        blob_info["parts_held"] = [name for i, name in enumerate(source.parts.names) if i in held]
     targets = sorted(set(np.linspace(1, len(seq.frames) - 1, n_targets).round().astype(int).tolist()))
     rows = []
     rest_verts = norm.to_normalized(src_v)
@@ -96,17 +102,25 @@ def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_poin
             "skinning": volumetric_iou(winding_inside(trimesh.Trimesh(skinned, source.mesh.faces, process=False),
                                                       pts), truth)})
     if not rows:
-        return {"rest": rest, "repose": float("nan"), "unchanged": float("nan"), "skinning": float("nan"), "targets": 0}
-    return {"rest": rest, **{k: float(np.mean([r[k] for r in rows])) for k in rows[0]}, "targets": len(rows)}
+        return {"rest": rest, "repose": float("nan"), "unchanged": float("nan"), "skinning": float("nan"),
+                "targets": 0, **blob_info}
+    return {"rest": rest, **{k: float(np.mean([r[k] for r in rows])) for k in rows[0]}, "targets": len(rows),
+            **blob_info}
 
 
 def gauges(rigger: Rigger, sequences: list[EvalSequence], n_targets: int = 4, log=print) -> dict:
     rows = {}
     for seq in sequences:
         rows[seq.name] = gauge_sequence(rigger, seq, n_targets)
-        log(f"[gauge] {seq.name}: " + " ".join(f"{k} {v:.4f}" for k, v in rows[seq.name].items() if k != "targets"))
-    keys = ("rest", "repose", "unchanged", "skinning")
-    return {"sequences": rows, "mean": {k: float(np.mean([r[k] for r in rows.values()])) for k in keys}}
+        log(f"[gauge] {seq.name}: " + " ".join(f"{k} {v:.4f}" for k, v in rows[seq.name].items()
+                                               if isinstance(v, float)))
+    keys = ("rest", "repose", "unchanged", "skinning", "radius_min", "radius_median", "radius_max")
+    out = {"sequences": rows, "mean": {k: float(np.mean([r[k] for r in rows.values()])) for k in keys}}
+    held = [r["parts_held"] for r in rows.values() if "parts_held" in r]
+    if held:  # the share of identities on which each part holds a blob (blob sanity)
+        names = sequences[0].frames[0].parts.names
+        out["parts_held"] = {name: float(np.mean([name in h for h in held])) for name in names}
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -138,6 +152,9 @@ def main(argv: list[str] | None = None) -> int:
         if ids:
             result[split] = gauges(rigger, gauge_sequences(category, ids), args.targets)
             print(f"[gauge] {split} mean: " + " ".join(f"{k} {v:.4f}" for k, v in result[split]["mean"].items()))
+            if "parts_held" in result[split]:
+                print(f"[gauge] {split} parts holding a blob (share of identities): "
+                      + ", ".join(f"{k} {v:.2f}" for k, v in result[split]["parts_held"].items()))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
     return 0

@@ -20,3 +20,11 @@ def winding_inside(mesh: trimesh.Trimesh, points: np.ndarray, chunk: int = 200_0
         return np.zeros(len(points), dtype=bool)
     out = [igl.fast_winding_number(V, F, points[i:i + chunk]) > 0.5 for i in range(0, len(points), chunk)]
     return np.concatenate(out) if out else np.zeros(0, dtype=bool)
+
+
+def nearest_parts(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Index of the part segment nearest each point. Shapes: points (K, 3), segments (P, 2, 3) -> (K,)"""
+    a, ab = segments[:, 0], segments[:, 1] - segments[:, 0]  # (P, 3)
+    t = np.clip(np.einsum("kpi,pi->kp", points[:, None] - a[None], ab) / (ab * ab).sum(-1), 0.0, 1.0)  # (K, P)
+    closest = a[None] + t[..., None] * ab[None]  # (K, P, 3)
+    return np.linalg.norm(points[:, None] - closest, axis=-1).argmin(1)

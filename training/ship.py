@@ -37,15 +37,8 @@ from canor_core.errors import CanorError
 from canor_core.inference import MODELS_DIR, Normalization
 
 from .evaluate import EvalFrame, EvalSequence, evaluate, markdown_table, procedural_identity_frames, run_test_sequences
+from .geometry import nearest_parts
 from .train import TRAIN_PRESETS, TrainConfig, build_config, parse_overrides, train
-
-
-def nearest_parts(points: np.ndarray, segments: np.ndarray) -> np.ndarray:
-    """Index of the part segment nearest each point. Shapes: points (K, 3), segments (P, 2, 3) -> (K,)"""
-    a, ab = segments[:, 0], segments[:, 1] - segments[:, 0]  # (P, 3)
-    t = np.clip(np.einsum("kpi,pi->kp", points[:, None] - a[None], ab) / (ab * ab).sum(-1), 0.0, 1.0)  # (K, P)
-    closest = a[None] + t[..., None] * ab[None]  # (K, P, 3)
-    return np.linalg.norm(points[:, None] - closest, axis=-1).argmin(1)
 
 
 def _apply(frames: np.ndarray, points: np.ndarray) -> np.ndarray:
