@@ -1,6 +1,7 @@
 """The add-on against bpy 5.0.1, headless: operators, the Python API and the CLI command."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -368,3 +369,35 @@ def test_a_mirror_reads_as_the_unmirrored_empty_and_a_zero_axis_keeps_its_rotati
     zeroed = api.read_pose(root)
     assert abs(abs(np.dot(zeroed.rotation[1], expected)) - 1.0) < 1e-6
     assert zeroed.effective_scale()[1, 0] == pytest.approx(0.05)
+
+
+def test_undo_after_rig_and_after_bake_leaves_a_consistent_scene(scene, checkpoint, tmp_path):
+    """bpy in background mode keeps no undo stack (``ed.undo``'s poll fails without a window),
+    so the test does what Blender's global undo does: it restores the file's data as it was
+    before the operator (``revert_mainfile`` of the state saved just before it). Everything an
+    operator changes lives in that data, so what comes back must be whole and work again."""
+    sc, obj = scene
+    assert bpy.ops.canor.rig(model=checkpoint) == {"FINISHED"}
+    bpy.ops.wm.revert_mainfile()  # undo Rig
+    assert [o.name for o in bpy.data.objects] == ["toy"]
+    obj = bpy.data.objects["toy"]
+    assert len(obj.constraints) == 0 and api.rig_of(obj) is None
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.canor.rig(model=checkpoint) == {"FINISHED"}  # and again
+    root = api.rig_of(obj)
+    move_blob(root, 2, (0.0, 0.0, 0.1))
+    bpy.ops.wm.save_mainfile()
+    assert bpy.ops.canor.bake() == {"FINISHED"}
+    (pc2,) = tmp_path.glob("*.pc2")
+    bpy.ops.wm.revert_mainfile()  # undo Bake: the modifier goes, the file stays (nothing points at it)
+    obj = bpy.data.objects["toy"]
+    root = api.rig_of(obj)
+    assert api.CACHE_MODIFIER not in obj.modifiers and len(api.blobs_of(root)) == len(root.children)
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.canor.bake() == {"FINISHED"}  # bakes again onto the same file
+    assert list(tmp_path.glob("*.pc2")) == [pc2]
+    mod = obj.modifiers[api.CACHE_MODIFIER]
+    assert Path(bpy.path.abspath(mod.filepath)) == pc2
+    sc = bpy.context.scene
+    sc.frame_set(3)
+    assert np.allclose(vertices(obj, evaluated=True), cache.read_pc2(pc2)[0][2], atol=1e-5)
