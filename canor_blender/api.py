@@ -197,13 +197,22 @@ def _blob_color(k: int) -> tuple[float, float, float, float]:
 def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
                collection: bpy.types.Collection | None = None) -> bpy.types.Object:
     """Rig a mesh object: encode it and build the root and blob empties. The mesh's data is
-    not touched; the object gets a Child Of constraint so it follows the root. -> the root"""
+    not touched; the object gets a Child Of constraint so it follows the root. ``model``
+    ``"AUTO"``: the bundled model whose decoded rest pose reproduces the mesh best
+    (``models.rank_models``; every score is kept on the root, ``root["canor_model_scores"]``).
+    -> the root"""
     from canor_core import CanorError
 
     verts, tris = mesh_arrays(obj)
     if rig_of(obj) is not None:
         raise RigError(f"'{obj.name}' already has a CANOR rig; remove it first")
+    scores = None
     try:
+        if model == models.AUTO:
+            if not models.bundled_names():
+                raise RigError("no bundled model is installed to choose from; pick a checkpoint file")
+            scores = models.rank_models(verts, tris, seed=seed)
+            model = scores[0][0]
         rigger = models.get_rigger(_model_path(model))
         rig = rigger.rig((verts, tris), seed=seed)
     except CanorError as exc:
@@ -218,6 +227,8 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     p = root.canor
     p.role, p.rig_id, p.source, p.model = "ROOT", uuid.uuid4().hex[:10], obj, model
     p.rig_json = json.dumps(rig.to_dict())
+    if scores is not None:
+        root["canor_model_scores"] = json.dumps([[name, round(score, 4)] for name, score in scores])
 
     rest = rig.rest_pose()
     radii = rig.radii()

@@ -27,3 +27,20 @@ def get_rigger(ref: str):
         _LOADED.clear()  # one model in memory at a time
         _LOADED[key] = Rigger.load(path)
     return _LOADED[key]
+
+
+AUTO = "AUTO"  # the model setting that picks the bundled model reproducing the mesh best
+
+
+def rank_models(vertices, faces, names: list[str] | None = None, seed: int = 0) -> list[tuple[str, float]]:
+    """Every bundled model's rest reconstruction of a mesh: the IoU of its decoded rest pose
+    against the mesh's own inside/outside at 8,192 points of the padded bounding box (the
+    inside test is computed once; each model costs one rig and one decode). Best first."""
+    from canor_core.inference import rest_fit_points
+
+    points, inside = rest_fit_points(vertices, faces, seed=seed)
+    scores = []
+    for name in names if names is not None else bundled_names():
+        rigger = get_rigger(name)
+        scores.append((name, rigger.rest_iou(rigger.rig((vertices, faces), seed=seed), points, inside)))
+    return sorted(scores, key=lambda item: -item[1])

@@ -37,7 +37,10 @@ class CanorObject(bpy.types.PropertyGroup):
 
 
 def _model_items(self, context):
-    items = [(name, name, f"the bundled {name} model") for name in models.bundled_names()]
+    names = models.bundled_names()
+    auto = [(models.AUTO, "Auto", "the bundled model whose decoded rest pose reproduces the mesh best "
+             "(each model is tried: about a second or two each)")] if len(names) > 1 else []
+    items = auto + [(name, name, f"the bundled {name} model") for name in names]
     return items + [("FILE", "Checkpoint file...", "a CANOR checkpoint (.safetensors) of your own")]
 
 

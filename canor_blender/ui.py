@@ -1,5 +1,7 @@
 """The sidebar panel (3D viewport, N panel, "CANOR" tab)."""
 
+import json
+
 import bpy
 
 from . import api, skeleton
@@ -22,6 +24,12 @@ class CANOR_PT_main(bpy.types.Panel):
             return
         layout.label(text=f"Rig of {root.canor.source.name if root.canor.source else '(missing mesh)'}")
         layout.label(text=f"Model: {root.canor.model}")
+        scores = root.get("canor_model_scores")
+        if scores:
+            col = layout.column(align=True)
+            col.label(text="Auto pick, rest fit (IoU):")
+            for name, score in json.loads(scores):
+                col.label(text=f"  {name}: {score:.3f}", icon="CHECKMARK" if name == root.canor.model else "BLANK1")
         row = layout.row(align=True)
         row.operator("canor.reset_pose", icon="LOOP_BACK")
         row.operator("canor.remove_rig", icon="X")

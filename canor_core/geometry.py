@@ -69,3 +69,20 @@ def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         aw * by - ax * bz + ay * bw + az * bx,
         aw * bz + ax * by - ay * bx + az * bw,
     ], dim=-1)
+
+
+def point_winding_number(queries: torch.Tensor, points: torch.Tensor, area_normals: torch.Tensor,
+                         chunk: int = 1024) -> torch.Tensor:
+    """Winding number of an oriented surface given as samples, at query points: the solid
+    angle its area elements subtend, Σ_i (a_i n_i)·(p_i − q) / (4π |p_i − q|³) (the dipole
+    sum of Barill et al. 2018, summed directly). About 1 inside a closed surface, 0 outside
+    (−1 inside when its normals point in); holes and loose pieces only blur it locally.
+
+    Shapes: queries (Q, 3), points (S, 3), area_normals (S, 3) (normal × area) -> (Q,)
+    """
+    out = []
+    for part in queries.split(chunk):
+        d = points[None] - part[:, None]  # (q, S, 3)
+        r3 = d.norm(dim=-1).clamp_min(1e-9) ** 3
+        out.append(((d * area_normals[None]).sum(-1) / r3).sum(-1) / (4 * math.pi))
+    return torch.cat(out) if out else queries.new_zeros(0)

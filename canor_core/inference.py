@@ -24,6 +24,7 @@ from .blobs import Blobs
 from .checkpoint import load_checkpoint
 from .deform import SurfaceTracker
 from .errors import InputError
+from .geometry import point_winding_number
 from .meshing import extract_mesh
 from .model import CanorModel
 
@@ -248,6 +249,42 @@ def surface_samples(shape: ShapeInput, n: int, seed: int) -> np.ndarray:
 MODELS_DIR = Path(__file__).parent / "models"
 
 
+def mesh_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, n_samples: int = 4096,
+                seed: int = 0) -> np.ndarray:
+    """Inside/outside of a triangle mesh at points, from the winding number of ``n_samples``
+    area-weighted surface samples (``geometry.point_winding_number``): |w| > 0.5, so a mesh
+    whose normals all point in reads the same. Works on open and multi-piece meshes, cost
+    independent of the face count. Shapes: (V, 3), (F, 3), points (Q, 3) -> bool (Q,)"""
+    verts = _finite_array(vertices, "mesh vertices", (-1, 3))
+    faces = np.asarray(faces, np.int64).reshape(-1, 3)
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    area = mesh.area_faces
+    if not len(faces) or not area.sum() > 0:
+        raise InputError("the mesh has no faces of non-zero area: nothing has an inside")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(faces), size=n_samples, p=area / area.sum())
+    u, v = rng.random((2, n_samples))
+    flip = u + v > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    tri = verts[faces[face]]  # (S, 3, 3)
+    samples = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
+    area_normals = mesh.face_normals[face] * (area.sum() / n_samples)
+    w = point_winding_number(*(torch.as_tensor(a, dtype=torch.float32) for a in (points, samples, area_normals)))
+    return (w.abs() > 0.5).numpy()
+
+
+def rest_fit_points(vertices: np.ndarray, faces: np.ndarray, n: int = 8192, pad: float = 0.1,
+                    seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Points uniform in a mesh's bounding box padded by ``pad`` × its longest side, and
+    whether each is inside (``mesh_inside``): the truth ``Rigger.rest_iou`` scores against.
+    Shapes: -> points (n, 3), inside (n,) bool"""
+    verts = _finite_array(vertices, "mesh vertices", (-1, 3))
+    norm = Normalization.of_points(verts)
+    lo, hi = verts.min(0) - pad * norm.extent, verts.max(0) + pad * norm.extent
+    points = np.random.default_rng(seed).uniform(lo, hi, (n, 3))
+    return points, mesh_inside(verts, faces, points, seed=seed)
+
+
 def bundled_models() -> dict[str, Path]:
     """The trained models that ship with canor_core, by category name."""
     return {p.stem: p for p in sorted(MODELS_DIR.glob("*.safetensors"))}
@@ -367,6 +404,14 @@ class Rigger:
         """
         self._check_rig(rig)
         return self._decode(rig, self.posed_blobs(rig, pose))
+
+    def rest_iou(self, rig: Rig, points: np.ndarray, inside: np.ndarray) -> float:
+        """How well the decoder reproduces the rigged shape in its own pose: IoU of the decoded
+        rest occupancy against the truth ``inside`` at ``points`` (object space; e.g. uniform in
+        the shape's padded box, ``mesh_inside``). Shapes: (Q, 3), (Q,) bool -> float"""
+        occupied = self.occupancy(rig, points) > 0.5
+        union = (occupied | inside).sum()
+        return float((occupied & inside).sum() / union) if union else 0.0
 
     @torch.no_grad()
     def occupancy(self, rig: Rig, points: np.ndarray, pose: Pose | None = None,

@@ -401,3 +401,26 @@ def test_undo_after_rig_and_after_bake_leaves_a_consistent_scene(scene, checkpoi
     sc = bpy.context.scene
     sc.frame_set(3)
     assert np.allclose(vertices(obj, evaluated=True), cache.read_pc2(pc2)[0][2], atol=1e-5)
+
+
+def test_auto_rigs_each_bundled_sample_with_its_own_model(tmp_path):
+    """Model "Auto": each bundled model's sample mesh (a category it trained on) is rigged by
+    that model, chosen by rest fit, and every score is kept for the panel."""
+    import trimesh
+
+    from canor_core import bundled_models
+
+    names = list(bundled_models())
+    if len(names) < 2:
+        pytest.skip("needs two bundled models")
+    for name in names:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        m = trimesh.load(bundled_models()[name].with_suffix(".sample.ply"), process=False)
+        obj = api.new_mesh_object(bpy.context.scene.collection, name, m.vertices, m.faces)
+        bpy.context.view_layer.objects.active = obj
+        bpy.context.scene.canor.model = "AUTO"
+        assert bpy.ops.canor.rig() == {"FINISHED"}
+        root = api.rig_of(obj)
+        scores = json.loads(root["canor_model_scores"])
+        assert root.canor.model == name == scores[0][0], scores
+        assert sorted(n for n, _ in scores) == sorted(names) and all(0 <= s <= 1 for _, s in scores)

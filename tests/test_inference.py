@@ -148,3 +148,26 @@ def test_reposing_with_another_frames_blobs_moves_toward_that_frame(rigger):
         pose = rigger.pose_of(toy_pose_mesh(target), rig)
         gains.append(iou_with_toy(rigger, rig, pose, target) - iou_with_toy(rigger, rig, None, target))
     assert np.mean(gains) > 0.02, gains
+
+
+def test_mesh_inside_from_surface_samples_matches_the_shape():
+    """Point winding numbers: right inside a sphere, outside it, with normals flipped, and on
+    an open mesh (a sphere with a cap missing) away from the hole."""
+    import trimesh
+
+    from canor_core.inference import mesh_inside, rest_fit_points
+
+    sphere = trimesh.creation.icosphere(4, radius=0.5)
+    pts = np.random.default_rng(1).uniform(-0.7, 0.7, (4000, 3))
+    r = np.linalg.norm(pts, axis=1)
+    clear = np.abs(r - 0.5) > 0.03  # away from the surface, where samples blur it
+    truth = r < 0.5
+    assert (mesh_inside(sphere.vertices, sphere.faces, pts)[clear] == truth[clear]).mean() > 0.995
+    flipped = sphere.faces[:, ::-1]
+    assert (mesh_inside(sphere.vertices, flipped, pts)[clear] == truth[clear]).mean() > 0.995
+    open_faces = sphere.faces[sphere.triangles_center[:, 2] < 0.45]  # a cap cut off
+    low = clear & (pts[:, 2] < 0.2)
+    assert (mesh_inside(sphere.vertices, open_faces, pts)[low] == truth[low]).mean() > 0.99
+    points, inside = rest_fit_points(sphere.vertices, sphere.faces, n=2000)
+    assert points.min() >= -0.6 - 1e-9 and points.max() <= 0.6 + 1e-9
+    assert abs(inside.mean() - (4 / 3 * np.pi * 0.125) / 1.2 ** 3) < 0.04  # the sphere's share of the box
