@@ -3,27 +3,39 @@
     python build.py                          # linux-x64, every wheel (torch CPU build)
     python build.py --platform windows-x64 --platform macos-arm64
     python build.py --deps none              # only the canor wheel (for a Python that has the rest)
+    python build.py --lock --platform linux-x64   # re-resolve the pins into locks/linux-x64.txt
 
-Stages ``canor_blender`` as the extension's package, builds the ``canor`` wheel
-(``canor_core`` and the bundled models) from this checkout, downloads the runtime wheels
-pinned in pyproject.toml for each platform (Python 3.11, the ABI of Blender 4.2 to 5.0;
-numpy and setuptools are left out: Blender bundles them), writes the wheel list into the *staged*
-manifest (the committed one is never modified), validates it and builds with Blender's
-own extension tool, which ships inside the bpy wheel.
+Stages ``canor_blender`` as the extension's package, builds the ``canor`` wheel (``canor_core``
+and the bundled models only: ``training`` is not what the add-on imports) from this checkout,
+downloads the runtime wheels of each platform exactly as ``locks/<platform>.txt`` lists them
+(every wheel by name, version and sha256, so two builds of one commit hold the same files; pip
+refuses a wheel whose hash differs), writes the wheel list into the *staged* manifest (the
+committed one is never modified), validates it and builds with Blender's own extension tool,
+which ships inside the bpy wheel.
+
+Wheels come from where a user's machine gets them: PyPI, and for Linux the PyTorch CPU wheel
+index too (PyPI's Linux torch is the multi-GB CUDA build), with no flag to type. ``--lock``
+resolves pyproject.toml's runtime pins (Python 3.11, the ABI of Blender 4.2 to 5.0; numpy and
+setuptools are left out: Blender bundles them) with every transitive dependency, and writes
+the lock.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent
+LOCKS = ROOT / "locks"
+TORCH_CPU_INDEX = "https://download.pytorch.org/whl/cpu"  # Linux torch CPU wheels (torch==X+cpu)
 PLATFORMS = {  # Blender platform -> pip platform tags
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64", "linux_x86_64"],
     "linux-arm64": ["manylinux_2_28_aarch64", "manylinux_2_17_aarch64", "manylinux2014_aarch64"],
@@ -58,18 +70,66 @@ def run(cmd: list[str]) -> None:
     subprocess.run(cmd, check=True)
 
 
-def download_wheels(platform: str, dest: Path, pip_args: list[str]) -> None:
-    reqs = runtime_requirements()
-    if platform.startswith("linux"):
-        # PyPI's Linux torch is the CUDA build (GBs); the CPU build carries the +cpu label
-        # (this machine has it on disk; elsewhere: --pip-arg=--extra-index-url=https://download.pytorch.org/whl/cpu).
-        reqs = [r + "+cpu" if r.startswith("torch==") else r for r in reqs]
+def _pip_download(platform: str, dest: Path, args: list[str]) -> None:
     tags = [x for tag in PLATFORMS[platform] for x in ("--platform", tag)]
+    index = ["--extra-index-url", TORCH_CPU_INDEX] if platform.startswith("linux") else []
     run([sys.executable, "-m", "pip", "download", "--quiet", "--only-binary=:all:", "--python-version", "3.11",
-         "--implementation", "cp", *tags, "--dest", str(dest), *pip_args, *reqs])
-    for wheel in dest.glob("*.whl"):
-        if wheel.name.split("-")[0].lower() in BUNDLED_BY_BLENDER:
-            wheel.unlink()
+         "--implementation", "cp", *tags, *index, "--dest", str(dest), *args])
+
+
+def _wheel_pin(wheel: Path) -> tuple[str, str]:
+    """(normalized name, version) from a wheel's file name."""
+    name, version = wheel.name.split("-")[:2]
+    return re.sub(r"[-_.]+", "-", name).lower(), version
+
+
+def write_lock(platform: str, path: Path, pip_args: list[str], requirements: list[str] | None = None) -> Path:
+    """Resolve the runtime pins (and everything they pull in) for a platform and write a pip
+    requirements file of exact versions with their sha256: what ``download_locked`` installs."""
+    reqs = requirements if requirements is not None else runtime_requirements()
+    if platform.startswith("linux"):  # the CPU build carries the +cpu label on the PyTorch index
+        reqs = [r + "+cpu" if r.startswith("torch==") and "+" not in r else r for r in reqs]
+    with tempfile.TemporaryDirectory() as tmp:
+        _pip_download(platform, Path(tmp), [*pip_args, *reqs])
+        lines = []
+        for wheel in sorted(Path(tmp).glob("*.whl"), key=lambda w: _wheel_pin(w)):
+            name, version = _wheel_pin(wheel)
+            if name in BUNDLED_BY_BLENDER:
+                continue
+            digest = hashlib.sha256(wheel.read_bytes()).hexdigest()
+            lines.append(f"{name}=={version} --hash=sha256:{digest}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"# Wheels of the CANOR extension for Blender on {platform} (Python 3.11), with their hashes.\n"
+                    f"# Written by `python build.py --lock --platform {platform}`; do not edit by hand.\n"
+                    + "\n".join(lines) + "\n")
+    print(f"locked {len(lines)} wheels for {platform} in {path}")
+    return path
+
+
+def download_locked(platform: str, lock: Path, dest: Path, pip_args: list[str]) -> None:
+    """Download exactly the wheels of a lock file (pip checks every hash; no resolution)."""
+    if not lock.exists():
+        sys.exit(f"error: no lock file {lock} for {platform}; write it with "
+                 f"`python build.py --lock --platform {platform}` and commit it")
+    _pip_download(platform, dest, ["--no-deps", "--require-hashes", "-r", str(lock), *pip_args])
+
+
+def build_canor_wheel(dest: Path) -> Path:
+    """The ``canor`` wheel of this checkout with ``canor_core`` (and its bundled models) only."""
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "src"
+        src.mkdir()
+        shutil.copytree(ROOT / "canor_core", src / "canor_core",
+                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        shutil.copy(ROOT / "README.md", src / "README.md")
+        project = (ROOT / "pyproject.toml").read_text()
+        only_core = project.replace('include = ["canor_core*", "training*"]', 'include = ["canor_core*"]')
+        if only_core == project:
+            sys.exit("error: pyproject.toml's package list changed; update build_canor_wheel")
+        (src / "pyproject.toml").write_text(only_core)
+        run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
+             "--wheel-dir", str(dest), str(src)])
+    return next(dest.glob("canor-*.whl"))
 
 
 def stage(out: Path, platforms: list[str], deps: str, pip_args: list[str]) -> Path:
@@ -79,12 +139,10 @@ def stage(out: Path, platforms: list[str], deps: str, pip_args: list[str]) -> Pa
     shutil.copytree(ROOT / "canor_blender", staged, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     wheels = staged / "wheels"
     wheels.mkdir()
-    run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
-         "--wheel-dir", str(wheels), str(ROOT)])
-    shutil.rmtree(ROOT / "build" / "lib", ignore_errors=True)  # setuptools' scratch copy
+    build_canor_wheel(wheels)
     if deps == "all":
         for platform in platforms:
-            download_wheels(platform, wheels, pip_args)
+            download_locked(platform, LOCKS / f"{platform}.txt", wheels, pip_args)
     manifest = (ROOT / "blender_manifest.toml").read_text()
     listed = ",\n".join(f'  "./wheels/{w.name}"' for w in sorted(wheels.glob("*.whl")))
     manifest = manifest.replace("\n[permissions]", f"\nplatforms = {platforms!r}\n"
@@ -101,8 +159,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="bundle every runtime wheel, or only the canor wheel")
     parser.add_argument("--out", default=str(ROOT / "dist"), help="output folder")
     parser.add_argument("--pip-arg", action="append", default=[], help="extra argument for pip download")
+    parser.add_argument("--lock", action="store_true", help="resolve the pins and write locks/<platform>.txt")
     args = parser.parse_args(argv)
     platforms = args.platform or ["linux-x64"]
+    if args.lock:
+        for platform in platforms:
+            write_lock(platform, LOCKS / f"{platform}.txt", args.pip_arg)
+        return 0
     out = Path(args.out).resolve()
     staged = stage(out, platforms, args.deps, args.pip_arg)
     tool = extension_tool()

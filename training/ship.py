@@ -147,8 +147,8 @@ def hardware() -> str:
     return f"{device}, torch {torch.__version__}, Python {platform.python_version()}"
 
 
-def deviations(model_config: dict) -> str:
-    """The card's line naming where the model departs from the paper's architecture."""
+def deviations(model_config: dict, train_config: dict | None = None) -> str:
+    """The card's line naming where the model and its training depart from the paper."""
     out = []
     if model_config.get("local_k"):
         out.append(f"a local-detail path (`local_k` = {model_config['local_k']}: each occupancy query also attends "
@@ -157,6 +157,11 @@ def deviations(model_config: dict) -> str:
     if model_config.get("augment_freqs") is not None:
         out.append(f"{model_config['augment_freqs']} octaves of γ(local) in the augmented blob features "
                    f"(the paper's encoding has {model_config.get('pe_freqs')})")
+    if (train_config or {}).get("lambda_cover"):
+        out.append(f"the voxel-weight regularizer also at the training queries (`lambda_cover` = "
+                   f"{train_config['lambda_cover']}: the blob kernels must match the occupancy near the surface, "
+                   "which makes the radii train and puts a blob on every part; "
+                   "ablation in docs/experiments/2026-12-14-cover-term.md)")
     return f"* Deviations from the paper: {'; '.join(out)}.\n" if out else ""
 
 
@@ -213,7 +218,7 @@ Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list)
 {warm}
 * Training config (`training.train.TrainConfig`): `{json.dumps(cfg)}`
 * Model (`canor_core.CanorConfig`): `{model_cfg}`, {meta['parameters']} parameters, {total_steps} steps.
-{deviations(meta['model_config'])}* Data: {source}.
+{deviations(meta['model_config'], cfg)}* Data: {source}.
 {split_lines}
 * Training time: {train_minutes:.1f} min on {hardware}.
 
