@@ -6,7 +6,10 @@
 Rigs the analytic toy quadruped meshed to about 10k vertices, keyframes one blob, and
 bakes the same frames three ways through the add-on's API: blob skinning only (no decoder,
 the baseline), keep-my-mesh (skinning + surface tracking, PC2) and neural remesh
-(marching cubes at --resolution, Alembic). Compare the ratios within one run.
+(marching cubes at --resolution, Alembic). Then, as the reference for real-time playback, the
+rig converted into a Blender armature (``canor_blender.skeleton``) plays the same frames through
+Blender's own Armature modifier (depsgraph evaluation of the deformed mesh per frame; the
+conversion itself is not timed). Compare the ratios within one run.
 """
 
 from __future__ import annotations
@@ -79,6 +82,18 @@ def main(argv=None) -> int:
     rows.append((f"neural remesh {args.resolution}³ (Alembic)",
                  per_frame(lambda: api.bake(scene, root, 1, args.frames, "REMESH", args.resolution,
                                             progress=lambda _: None))))
+    from canor_blender import skeleton
+
+    skeleton.convert_to_armature(scene, root, 1, args.frames, n_poses=8, n_held_out=2, progress=lambda _: None)
+
+    def play_armature() -> None:
+        for f in range(1, args.frames + 1):
+            scene.frame_set(f)
+            evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+            co = np.empty(len(evaluated.data.vertices) * 3, np.float32)
+            evaluated.data.vertices.foreach_get("co", co)
+
+    rows.append(("Blender Armature modifier (converted rig; reference)", per_frame(play_armature)))
     base = rows[0][1]
     print("| mode | s / frame | × baseline |\n|---|---|---|")
     for name, sec in rows:

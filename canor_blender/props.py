@@ -30,8 +30,8 @@ class CanorObject(bpy.types.PropertyGroup):
     rest_location: FloatVectorProperty(size=3)
     rest_rotation: FloatVectorProperty(size=4, default=(1.0, 0.0, 0.0, 0.0))
     rest_scale: FloatVectorProperty(size=3, default=(1.0, 1.0, 1.0))
-    # Armature only: the rig it was converted from, and what the conversion switched off on
-    # the mesh (JSON), so that removing the armature puts it back.
+    # Armature: the rig it was converted from. Armature and rig root: what the conversion made
+    # and switched off on the mesh (JSON), so that removing the armature puts it back.
     rig_root: PointerProperty(type=bpy.types.Object, description="the CANOR rig this armature was converted from")
     restore_json: StringProperty()
 

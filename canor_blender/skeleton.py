@@ -92,6 +92,14 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
     source = root.canor.source
     if armature_of(root) is not None:
         raise api.RigError(f"rig '{root.name}' already has an armature; remove it first")
+    view_layer = bpy.context.view_layer
+    view_layer.update()  # (which objects it holds is synced lazily, e.g. after excluding a collection)
+    if view_layer.objects.get(source.name) != source:
+        raise api.RigError(f"mesh '{source.name}' is not in the view layer (its collection is excluded or "
+                           "hidden); include it to convert")
+    active = view_layer.objects.active
+    if active is not None and active.mode != "OBJECT":  # edit-mode changes reach the mesh data first
+        bpy.ops.object.mode_set(mode="OBJECT")
     taken = [bone_name(k) for k in range(rig.n_blobs) if bone_name(k) in source.vertex_groups]
     if ROOT_BONE in source.vertex_groups or taken:
         raise api.RigError(f"mesh '{source.name}' already has a vertex group '{(taken or [ROOT_BONE])[0]}'; "
@@ -122,15 +130,19 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
                "cache": None if cache_mod is None else [cache_mod.show_viewport, cache_mod.show_render]}
     if follow is not None:
         follow.enabled = False
-    bpy.context.view_layer.update()
+    view_layer.update()
     mesh_world = source.matrix_world.copy()  # the mesh where it stands without the rig
-    follow_inverse = follow.inverse_matrix.copy() if follow is not None else root.matrix_world.inverted_safe()
+    # The root bone carries the root's motion only if the mesh followed the root (the rig's
+    # Child Of, enabled); then world(t) = root(t) · inverse · mesh_world, as the constraint does.
+    follow_inverse = follow.inverse_matrix.copy() if follow is not None and restore["follow"] else None
     if follow is not None:
         follow.enabled = restore["follow"]
+    restore["groups"] = [bone_name(k) for k in used]
 
     data = bpy.data.armatures.new(f"{source.name} CANOR armature")
     obj = bpy.data.objects.new(data.name, data)
-    (root.users_collection[0] if root.users_collection else scene.collection).objects.link(obj)
+    home = next((c for c in source.users_collection if source.name in c.all_objects), scene.collection)
+    home.objects.link(obj)  # beside the mesh: in the view layer, so edit mode can reach it
     obj.matrix_world = mesh_world
     obj.show_in_front = True
     obj.canor.role, obj.canor.rig_id, obj.canor.rig_root = "ARMATURE", root.canor.rig_id, root
@@ -145,24 +157,20 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
             eb.matrix = Matrix(rest_frames[k].tolist())  # head at the centre, axes the blob's
             eb.length = float(radii[k])
             eb.parent = top
-    _edit_bones(obj, build)
 
     try:
+        _edit_bones(obj, build)
         _skin_mesh(source, obj, fit.weights, used)
         _key_animation(scene, root, blobs, obj, frames, rigger, rig, mesh_world, follow_inverse, used)
     except Exception:
-        for group in [g for g in source.vertex_groups if g.name.startswith("CANOR ")]:
-            source.vertex_groups.remove(group)
-        mod = source.modifiers.get(ARMATURE_MODIFIER)
-        if mod is not None:
-            source.modifiers.remove(mod)
+        _undo_skin(source, restore["groups"])
         _delete_armature(obj)
         raise
     if follow is not None:
         follow.enabled = False
     if cache_mod is not None:
         cache_mod.show_viewport = cache_mod.show_render = False
-    obj.canor.restore_json = json.dumps(restore)
+    obj.canor.restore_json = root.canor.restore_json = json.dumps(restore)
     obj["canor_fit"] = json.dumps({"bones": len(used), "poses": fit.n_poses, "held_out": fit.n_held_out,
                                    "chosen": fit.chosen, "errors": fit.errors, "extent": rig.normalization.extent})
     e = fit.errors.get(fit.chosen)
@@ -187,7 +195,7 @@ def _skin_mesh(source: bpy.types.Object, obj: bpy.types.Object, weights: np.ndar
 
 
 def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, mesh_world: Matrix,
-                   follow_inverse: Matrix, used: list[int]) -> None:
+                   follow_inverse: Matrix | None, used: list[int]) -> None:
     """Bone keyframes on every frame: the root bone takes the rig root's motion (as the Child
     Of constraint moved the mesh), each blob bone its blob's motion from rest."""
     from canor_core.armature import bone_frames
@@ -212,7 +220,8 @@ def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, mesh_wor
     progress = cache.Progress(f"keying '{obj.name}'", len(frames))
     try:
         for i, (f, pose) in enumerate(api.frame_poses(scene, root, frames)):
-            key(pose_bones[ROOT_BONE], to_mesh @ root.matrix_world @ follow_inverse @ mesh_world, f)
+            key(pose_bones[ROOT_BONE], Matrix.Identity(4) if follow_inverse is None
+                else to_mesh @ root.matrix_world @ follow_inverse @ mesh_world, f)
             rest_m, posed_m = bone_frames(rig, rigger, pose)
             motion = posed_m @ np.linalg.inv(rest_m)  # (K, 4, 4) object space
             for k in used:
@@ -232,31 +241,40 @@ def _delete_armature(obj: bpy.types.Object) -> None:
         bpy.data.actions.remove(action)
 
 
+def _undo_skin(source: bpy.types.Object, groups: list[str]) -> None:
+    """Remove the Armature modifier and the vertex groups a conversion made (by name)."""
+    mod = source.modifiers.get(ARMATURE_MODIFIER)
+    if mod is not None:
+        source.modifiers.remove(mod)
+    for group in [g for g in source.vertex_groups if g.name in set(groups)]:
+        source.vertex_groups.remove(group)
+
+
 def remove_armature(root: bpy.types.Object) -> None:
     """Delete the rig's armature, its vertex groups and modifier on the mesh, and switch the
-    rig's constraint and mesh cache back on as they were. No armature: nothing happens."""
+    rig's constraint and mesh cache back on as they were. What the conversion changed is
+    recorded on the root too, so this also cleans up after an armature deleted by hand."""
     obj = armature_of(root)
-    if obj is None:
+    record = root.canor.restore_json or (obj.canor.restore_json if obj is not None else "")
+    if obj is None and not record:
         return
+    try:
+        restore = json.loads(record or "{}")
+    except ValueError:
+        restore = {}
     source = root.canor.source
     if source is not None:
-        mod = source.modifiers.get(ARMATURE_MODIFIER)
-        if mod is not None:
-            source.modifiers.remove(mod)
-        names = {ROOT_BONE, *(b.name for b in obj.data.bones)}
-        for group in [g for g in source.vertex_groups if g.name in names]:
-            source.vertex_groups.remove(group)
-        try:
-            restore = json.loads(obj.canor.restore_json or "{}")
-        except ValueError:
-            restore = {}
+        groups = restore.get("groups") or ([b.name for b in obj.data.bones] if obj is not None else [])
+        _undo_skin(source, groups)
         follow = next((c for c in source.constraints if c.name == api.FOLLOW_CONSTRAINT), None)
         if follow is not None and restore.get("follow") is not None:
             follow.enabled = bool(restore["follow"])
         cache_mod = source.modifiers.get(api.CACHE_MODIFIER)
         if cache_mod is not None and restore.get("cache") is not None:
             cache_mod.show_viewport, cache_mod.show_render = (bool(v) for v in restore["cache"])
-    _delete_armature(obj)
+    root.canor.restore_json = ""
+    if obj is not None:
+        _delete_armature(obj)
 
 
 def export_rigged(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os.PathLike,
@@ -267,7 +285,7 @@ def export_rigged(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os
     if obj is None:
         raise api.RigError(f"rig '{root.name}' has no armature: convert it first")
     source = root.canor.source
-    path = Path(path)
+    path = Path(bpy.path.abspath(str(path)))  # "//name.glb" is relative to the .blend
     suffix = path.suffix.lower()
     if suffix not in {".glb", ".fbx"}:
         raise api.RigError(f"export to .glb or .fbx, not '{path.suffix or path.name}'")
@@ -281,11 +299,14 @@ def export_rigged(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os
     # The exporters skin a mesh that is a child of its armature; it is parented for the export
     # only, with a parent inverse that keeps its world transform and its own channels.
     parent, parent_inverse, basis = source.parent, source.matrix_parent_inverse.copy(), source.matrix_basis.copy()
-    above = (parent.matrix_world @ parent_inverse) if parent is not None else Matrix.Identity(4)
+    parent_type, parent_bone = source.parent_type, source.parent_bone
+    view_layer.update()
+    above = source.matrix_world @ basis.inverted_safe()  # everything above the mesh's own channels
     try:
         for o in selected:
             o.select_set(False)
         source.parent = obj
+        source.parent_type = "OBJECT"
         source.matrix_parent_inverse = obj.matrix_world.inverted_safe() @ above
         source.matrix_basis = basis
         source.select_set(True)
@@ -308,6 +329,7 @@ def export_rigged(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os
                 raise api.RigError(f"Blender's exporter failed for {path}")
     finally:
         source.parent = parent
+        source.parent_type, source.parent_bone = parent_type, parent_bone
         source.matrix_parent_inverse = parent_inverse
         source.matrix_basis = basis
         scene.frame_start, scene.frame_end = saved_range

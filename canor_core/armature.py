@@ -19,10 +19,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .deform import _blob_motions, _edge_averaging, skinning_weights, weld_vertices
+from .deform import _blob_motions, _edge_averaging, weld_vertices
 from .errors import InputError
 from .geometry import quaternion_to_matrix
 from .inference import Pose, Rig, Rigger
+from .voxelize import blob_local_coords
 
 # A blob whose opacity is below this never gets a bone: its kernel is scaled by o, so at its
 # own centre it weighs less than a tenth of a full blob's and never leads a vertex (the
@@ -120,21 +121,23 @@ def _project_simplex(w: np.ndarray, mask: np.ndarray) -> np.ndarray:
     css = np.cumsum(np.where(finite, u, 0.0), axis=1)
     j = np.arange(1, w.shape[1] + 1)
     cond = finite & (u - (css - 1.0) / j > 0)
-    rho = cond.sum(1)  # ≥ 1 for any row with one allowed entry
+    rho = np.maximum(np.where(cond, j, 0).max(1), 1)  # the last index where the condition holds
     theta = (css[np.arange(len(w)), rho - 1] - 1.0) / rho
     return np.where(mask, np.maximum(w - theta[:, None], 0.0), 0.0)
 
 
-def _solve_simplex(G: np.ndarray, c: np.ndarray, w: np.ndarray, mask: np.ndarray,
-                   iterations: int = 300, tol: float = 1e-6) -> np.ndarray:
-    """min ½ wᵀGw − cᵀw on the simplex (per row, entries off ``mask`` fixed at 0): accelerated
-    projected gradient, all rows at once, until no weight moves by more than ``tol``.
-    Shapes: G (V, C, C), c (V, C), w (V, C), mask (V, C)"""
-    L = np.linalg.eigvalsh(G)[:, -1:].clip(1e-12)  # (V, 1) step 1 / L
+def _solve_simplex(G: np.ndarray, c: np.ndarray, w: np.ndarray, mask: np.ndarray, lam: float = 0.0,
+                   top: np.ndarray | None = None, iterations: int = 300, tol: float = 1e-6) -> np.ndarray:
+    """min ½ wᵀ(G + λI)w − cᵀw on the simplex (per row, entries off ``mask`` fixed at 0):
+    accelerated projected gradient, all rows at once, until no weight moves by more than
+    ``tol``. ``top``: G's largest eigenvalue per row, if known (the step is 1 / (top + λ)).
+    Shapes: G (V, C, C), c (V, C), w (V, C), mask (V, C), top (V,)"""
+    top = np.linalg.eigvalsh(G)[:, -1] if top is None else top
+    L = (top + lam).clip(1e-12)[:, None]  # (V, 1)
     w = _project_simplex(w, mask)
     y, t = w.copy(), 1.0
     for i in range(iterations):
-        grad = (G @ y[..., None])[..., 0] - c
+        grad = (G @ y[..., None])[..., 0] + lam * y - c
         w_next = _project_simplex(y - grad / L, mask)
         t_next = (1 + np.sqrt(1 + 4 * t * t)) / 2
         y = w_next + ((t - 1) / t_next) * (w_next - w)
@@ -185,10 +188,14 @@ def fit_skin(rig: Rig, rigger: Rigger, vertices: np.ndarray, faces: np.ndarray |
         np.add.at(total, copies, norm.to_normalized(v))
         return total / counts
 
-    kernel = skinning_weights(torch.as_tensor(points, dtype=torch.float64), rig.blobs,
-                              rigger.cfg.kernel_c).numpy()  # (W, K)
-    kernel = np.where(bones, kernel, 0.0)
-    kernel /= kernel.sum(1, keepdims=True).clip(1e-12)
+    # The rest kernels normalized over the blobs that get a bone (a softmax of log-weights, so
+    # a point far from every kernel still gets its nearest bone rather than an empty row).
+    local = blob_local_coords(torch.as_tensor(points, dtype=torch.float64), *(
+        getattr(rig.blobs, a).to(torch.float64) for a in ("x", "r", "s")))[0]  # (W, K, 3)
+    log_w = np.log(np.clip(rig.opacity(), 1e-12, None))[None] - rigger.cfg.kernel_c * (local * local).sum(-1).numpy()
+    log_w = np.where(bones[None], log_w, -np.inf)
+    kernel = np.exp(log_w - log_w.max(1, keepdims=True))
+    kernel /= kernel.sum(1, keepdims=True)
     C = min(candidates, int(bones.sum()))
     cand = np.argsort(-kernel, axis=1)[:, :C]  # (W, C)
 
@@ -216,11 +223,11 @@ def fit_skin(rig: Rig, rigger: Rigger, vertices: np.ndarray, faces: np.ndarray |
     faces_w = None if faces is None or not len(faces) else copies[np.asarray(faces, np.int64)]
     averaging = _edge_averaging(W, faces_w)
     w0 = np.take_along_axis(kernel, cand, 1)
-    eye = np.eye(C)[None]
+    largest = np.linalg.eigvalsh(G)[:, -1]  # (W,) once for every prior
 
     def solve(prior: float) -> np.ndarray:
         lam = prior * len(poses)
-        w = _solve_simplex(G + lam * eye, c + lam * w0, w0, np.ones_like(w0, bool))
+        w = _solve_simplex(G, c + lam * w0, w0, np.ones_like(w0, bool), lam, largest)
         full = np.zeros((W, K))
         np.put_along_axis(full, cand, w, 1)
         if averaging is not None:
@@ -230,7 +237,7 @@ def fit_skin(rig: Rig, rigger: Rigger, vertices: np.ndarray, faces: np.ndarray |
         keep = np.zeros_like(smooth, bool)
         np.put_along_axis(keep, np.argsort(-smooth, axis=1)[:, :influences], True, 1)
         smooth = _project_simplex(np.where(keep, smooth, 0.0), keep)
-        w = _solve_simplex(G + lam * eye, c + lam * smooth, smooth, keep)
+        w = _solve_simplex(G, c + lam * smooth, smooth, keep, lam, largest)
         fitted = np.zeros((W, K))
         np.put_along_axis(fitted, cand, w, 1)
         fitted[fitted < 1e-4] = 0.0

@@ -217,6 +217,34 @@ def test_remove_rig_also_removes_its_armature(tmp_path, checkpoint):
     assert np.array_equal(np.asarray(obj.matrix_world), m0)
 
 
+def test_an_armature_deleted_by_hand_is_cleaned_up_by_remove(tmp_path, checkpoint):
+    mesh = toy_rest()
+    sc, obj = new_scene(tmp_path, mesh.vertices, mesh.faces)
+    root = api.rig_object(obj, checkpoint)
+    mine = obj.vertex_groups.new(name="CANOR my own group")  # the user's: must survive
+    skeleton.convert_to_armature(sc, root, n_poses=4, n_held_out=1)
+    bpy.data.objects.remove(skeleton.armature_of(root))  # the X key, not Remove armature
+    skeleton.remove_armature(root)
+    assert [g.name for g in obj.vertex_groups] == [mine.name]
+    assert skeleton.ARMATURE_MODIFIER not in obj.modifiers and obj.constraints[api.FOLLOW_CONSTRAINT].enabled
+
+
+def test_convert_refuses_a_mesh_outside_the_view_layer_and_changes_nothing(tmp_path, checkpoint):
+    mesh = toy_rest()
+    sc, obj = new_scene(tmp_path, mesh.vertices, mesh.faces)
+    root = api.rig_object(obj, checkpoint)
+    hidden = bpy.data.collections.new("excluded")
+    sc.collection.children.link(hidden)
+    for o in (obj, root, *api.blobs_of(root)):
+        for c in list(o.users_collection):
+            c.objects.unlink(o)
+        hidden.objects.link(o)
+    bpy.context.view_layer.layer_collection.children["excluded"].exclude = True
+    with pytest.raises(api.RigError, match="not in the view layer"):
+        skeleton.convert_to_armature(sc, root, n_poses=4, n_held_out=1)
+    assert not bpy.data.armatures and len(obj.vertex_groups) == 0 and len(obj.modifiers) == 0
+
+
 def test_convert_refuses_a_vertex_group_it_would_overwrite(tmp_path, checkpoint):
     mesh = toy_rest()
     sc, obj = new_scene(tmp_path, mesh.vertices, mesh.faces)
