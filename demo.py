@@ -186,10 +186,10 @@ def main(argv=None) -> int:
         if strip is not None:
             below = render_strip(scene, obj, KEYFRAMES, out / "armature_strip.png")
             save_png(np.concatenate([below, strip], axis=0), out / "bake_vs_armature.png")  # bake on top
-    print(f"[demo] wrote {out / (name + '_canor.blend')}, {cache.name}, frames/, poses.json"
-          f"{'' if args.no_render else ', strip.png'}"
-          f"{(', ' + name + '_armature.glb' + ('' if args.no_render else ', bake_vs_armature.png')) if args.armature else ''}"
-          f" in {time.perf_counter() - t0:.0f} s")
+    written = [f"{out / (name + '_canor.blend')}", cache.name, "frames/", "poses.json"]
+    written += [] if args.no_render else ["strip.png"]
+    written += [f"{name}_armature.glb"] + ([] if args.no_render else ["bake_vs_armature.png"]) if args.armature else []
+    print(f"[demo] wrote {', '.join(written)} in {time.perf_counter() - t0:.0f} s")
     return 0
 
 

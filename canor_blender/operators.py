@@ -228,19 +228,21 @@ class CANOR_OT_convert_armature(bpy.types.Operator):
                        description="random poses of the rig the weights are fitted to")
 
     def execute(self, context):
-        wm = context.window_manager
+        workspace = context.workspace  # the status bar; None headless
+
+        def say(msg: str) -> None:
+            if workspace is not None:
+                workspace.status_text_set(f"CANOR: {msg}")
+            else:
+                print(f"CANOR: {msg}")
+
         try:
-            root = _active_rig(context)
-            wm.progress_begin(0, 100)
-            obj = skeleton.convert_to_armature(context.scene, root, n_poses=self.poses,
-                                               progress=lambda msg: context.workspace.status_text_set(f"CANOR: {msg}")
-                                               if context.workspace else print(f"CANOR: {msg}"))
+            obj = skeleton.convert_to_armature(context.scene, _active_rig(context), n_poses=self.poses, progress=say)
         except Exception as exc:  # noqa: BLE001 - nothing was changed
             return _fail(self, exc)
         finally:
-            wm.progress_end()
-            if context.workspace:
-                context.workspace.status_text_set(None)
+            if workspace is not None:
+                workspace.status_text_set(None)
         fit = json.loads(obj["canor_fit"])
         e = fit["errors"].get(fit["chosen"], {}) if fit.get("chosen") else {}
         detail = f"; held-out vertex error mean {e['mean']:.3g}, 95th percentile {e['p95']:.3g}" if e else ""

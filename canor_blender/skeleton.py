@@ -15,7 +15,6 @@ bake reads it).
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -317,9 +316,9 @@ def export_rigged(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os
             if suffix == ".fbx":
                 if not hasattr(bpy.ops.export_scene, "fbx"):
                     raise api.RigError("Blender's FBX exporter is not enabled; enable 'FBX format' or export .glb")
-                result = bpy.ops.export_scene.fbx(filepath=tmp, use_selection=True, add_leaf_bones=False,
-                                                  bake_anim=True, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False,
-                                                  object_types={"ARMATURE", "MESH"})
+                result = bpy.ops.export_scene.fbx(
+                    filepath=tmp, use_selection=True, add_leaf_bones=False, object_types={"ARMATURE", "MESH"},
+                    bake_anim=True, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False)
             else:
                 result = bpy.ops.export_scene.gltf(
                     filepath=tmp, export_format="GLB",
