@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import importlib.util
+import os
 import re
 import shutil
 import subprocess
@@ -83,10 +84,36 @@ def _wheel_pin(wheel: Path) -> tuple[str, str]:
     return re.sub(r"[-_.]+", "-", name).lower(), version
 
 
+UV_PLATFORMS = {"windows-x64": "x86_64-pc-windows-msvc", "macos-arm64": "aarch64-apple-darwin",
+                "linux-arm64": "aarch64-manylinux_2_28"}
+
+
 def write_lock(platform: str, path: Path, pip_args: list[str], requirements: list[str] | None = None) -> Path:
     """Resolve the runtime pins (and everything they pull in) for a platform and write a pip
-    requirements file of exact versions with their sha256: what ``download_locked`` installs."""
+    requirements file of exact versions with their sha256: what ``download_locked`` installs.
+
+    linux-x64 is resolved by downloading (``pip download``, the PyTorch CPU index included);
+    the other platforms by ``uv pip compile --python-platform``, because pip evaluates
+    dependency markers for the machine it runs on, not the target (torch's Linux-only CUDA
+    wheels would be required for Windows)."""
     reqs = requirements if requirements is not None else runtime_requirements()
+    if platform in UV_PLATFORMS:
+        if shutil.which("uv") is None:
+            sys.exit(f"error: locking {platform} needs uv (pip install uv): pip cannot resolve for another platform")
+        with tempfile.TemporaryDirectory() as tmp:
+            req_in = Path(tmp) / "requirements.in"
+            req_in.write_text("\n".join(reqs) + "\n")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            os.environ.setdefault("MACOSX_DEPLOYMENT_TARGET", "14.0")  # torch's macOS wheels need 14
+            run(["uv", "pip", "compile", str(req_in), "--python-platform", UV_PLATFORMS[platform],
+                 "--python-version", "3.11", "--generate-hashes", "--no-header", "--quiet",
+                 *(f"--no-emit-package={p}" for p in sorted(BUNDLED_BY_BLENDER)), "-o", str(path)])
+        body = path.read_text()
+        path.write_text(f"# Wheels of the CANOR extension for Blender on {platform} (Python 3.11), with their hashes.\n"
+                        f"# Written by `python build.py --lock --platform {platform}` (uv); do not edit by hand.\n"
+                        + body)
+        print(f"locked {body.count('==')} packages for {platform} in {path}")
+        return path
     if platform.startswith("linux"):  # the CPU build carries the +cpu label on the PyTorch index
         reqs = [r + "+cpu" if r.startswith("torch==") and "+" not in r else r for r in reqs]
     with tempfile.TemporaryDirectory() as tmp:

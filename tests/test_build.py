@@ -51,11 +51,19 @@ def test_lock_pins_every_wheel_by_hash_and_a_changed_wheel_is_refused(tmp_path):
         build.download_locked("windows-x64", tmp_path / "locks" / "windows-x64.txt", got, offline)
 
 
-def test_committed_lock_pins_torch_cpu_and_leaves_out_what_blender_has():
-    lock = (ROOT / "locks" / "linux-x64.txt").read_text()
-    pins = dict(line.split(" ")[0].split("==") for line in lock.splitlines() if line and not line.startswith("#"))
-    assert pins["torch"].endswith("+cpu") and "numpy" not in pins and "libigl" not in pins
-    assert all("--hash=sha256:" in line for line in lock.splitlines() if line and not line.startswith("#"))
+@pytest.mark.parametrize("platform", sorted(p.stem for p in (ROOT / "locks").glob("*.txt")))
+def test_committed_locks_pin_every_runtime_wheel_by_hash(platform):
+    import re
+
+    text = (ROOT / "locks" / f"{platform}.txt").read_text()
+    entries = re.split(r"\n(?=[a-z0-9])", re.sub(r"(?m)^#.*\n?", "", text).strip())  # one per package
+    pins = {}
+    for entry in entries:
+        name, version = re.match(r"([a-z0-9-]+)==(\S+)", entry).groups()
+        assert "--hash=sha256:" in entry, entry
+        pins[name] = version
+    assert "numpy" not in pins and "setuptools" not in pins and "libigl" not in pins
+    assert pins["torch"].endswith("+cpu") == platform.startswith("linux")  # the CPU build, by its label
     for req in build.runtime_requirements():  # every runtime pin is locked at its version
         name, version = req.split("==")
         assert pins[name.lower()].split("+")[0] == version
