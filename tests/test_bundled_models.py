@@ -45,7 +45,8 @@ def test_bundled_model_card_matches_its_weights(name):
 def test_model_reposes_a_test_shape_closer_than_leaving_it_unchanged(name):
     """A shipped model re-poses the source of the held-out test sequence that moves most (the
     lowest source-unchanged IoU on its card: the fish swimming, the quadruped walking) toward
-    its last frame: closer (volumetric IoU) to that frame than the source left as it is. (Not
+    its last frame: closer (volumetric IoU) to that frame than the source left as it is, by a
+    margin. (Not
     yet on idle clips, where the motion is smaller than the decoder's reconstruction error.)"""
     import json
 
@@ -69,4 +70,8 @@ def test_model_reposes_a_test_shape_closer_than_leaving_it_unchanged(name):
     def iou(a, b):
         return (a & b).sum() / (a | b).sum()
 
-    assert iou(reposed, truth) > iou(unchanged, truth) + 0.05, (iou(reposed, truth), iou(unchanged, truth))
+    # At least 0.05 closer, or a quarter of the way to the truth when the clip moves less than
+    # that (a bar of 0.05 is out of reach by construction when unchanged is within 0.05 of 1).
+    gap = 1.0 - iou(unchanged, truth)
+    assert iou(reposed, truth) > iou(unchanged, truth) + min(0.05, 0.25 * gap), (iou(reposed, truth),
+                                                                                  iou(unchanged, truth))
