@@ -19,11 +19,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .deform import _blob_motions, _edge_averaging, weld_vertices
+from .deform import _blob_motions, _edge_averaging, skinning_weights, weld_vertices
 from .errors import InputError
-from .geometry import quaternion_to_matrix
+from .geometry import quaternion_multiply, quaternion_to_matrix
 from .inference import Pose, Rig, Rigger
-from .voxelize import blob_local_coords
 
 # A blob whose opacity is below this never gets a bone: its kernel is scaled by o, so at its
 # own centre it weighs less than a tenth of a full blob's and never leads a vertex (the
@@ -93,16 +92,9 @@ def sample_poses(rig: Rig, n: int, seed: int = 0, max_angle: float = MAX_ANGLE,
         direction = rng.normal(size=(K, 3))
         direction /= np.linalg.norm(direction, axis=1, keepdims=True)
         offset = direction * (rng.uniform(0.0, max_offset, K) * radius)[:, None]
-        out.append(Pose(rest.location + offset, _quat_mul(turn, rest.rotation)))
+        rotation = quaternion_multiply(torch.from_numpy(turn), torch.from_numpy(rest.rotation)).numpy()
+        out.append(Pose(rest.location + offset, rotation))
     return out
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton products of (w, x, y, z) quaternions, row by row. Shapes: (K, 4), (K, 4) -> (K, 4)"""
-    w1, x1, y1, z1 = a.T
-    w2, x2, y2, z2 = b.T
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], 1)
 
 
 def skin(vertices: np.ndarray, weights: np.ndarray, rest: np.ndarray, posed: np.ndarray) -> np.ndarray:
@@ -188,14 +180,10 @@ def fit_skin(rig: Rig, rigger: Rigger, vertices: np.ndarray, faces: np.ndarray |
         np.add.at(total, copies, norm.to_normalized(v))
         return total / counts
 
-    # The rest kernels normalized over the blobs that get a bone (a softmax of log-weights, so
-    # a point far from every kernel still gets its nearest bone rather than an empty row).
-    local = blob_local_coords(torch.as_tensor(points, dtype=torch.float64), *(
-        getattr(rig.blobs, a).to(torch.float64) for a in ("x", "r", "s")))[0]  # (W, K, 3)
-    log_w = np.log(np.clip(rig.opacity(), 1e-12, None))[None] - rigger.cfg.kernel_c * (local * local).sum(-1).numpy()
-    log_w = np.where(bones[None], log_w, -np.inf)
-    kernel = np.exp(log_w - log_w.max(1, keepdims=True))
-    kernel /= kernel.sum(1, keepdims=True)
+    # The rest kernels normalized over the blobs that get a bone (a point far from every kernel
+    # still gets its nearest bone rather than an empty row).
+    kernel = skinning_weights(torch.as_tensor(points, dtype=torch.float64), rig.blobs, rigger.cfg.kernel_c,
+                              active=torch.from_numpy(bones)).numpy()  # (W, K)
     C = min(candidates, int(bones.sum()))
     cand = np.argsort(-kernel, axis=1)[:, :C]  # (W, C)
 
@@ -249,23 +237,24 @@ def fit_skin(rig: Rig, rigger: Rigger, vertices: np.ndarray, faces: np.ndarray |
     cut /= cut.sum(1, keepdims=True)
 
     say(f"fitting {W} points x {C} candidate bones over {len(poses)} poses")
-    options = {f"fitted (prior {p:g})": solve(p) for p in priors}
-    errors, chosen = {}, next(iter(options))
+    weightings = {**{f"fitted (prior {p:g})": solve(p) for p in priors}, "kernel": cut}
+    errors, chosen = {}, next(iter(weightings))
     if len(held_out):
         # The prior is chosen on the held-out poses (the kernels themselves compete too).
         Ah, th = motions(held_out)
         Yh = np.stack([welded(v) for v in held_out_targets])  # (H, W, 3)
-        for name, weights in (*options.items(), ("kernel", cut)):
-            d = np.empty((len(held_out), W))
-            for lo in range(0, W, CHUNK):
-                sl = slice(lo, lo + CHUNK)
-                moved = np.einsum("hkij,wj->hwki", Ah, points[sl]) + th[:, None]  # (H, w, K, 3)
-                d[:, sl] = np.linalg.norm(np.einsum("wk,hwki->hwi", weights[sl], moved) - Yh[:, sl], axis=-1)
+        dist = {name: np.empty((len(held_out), W)) for name in weightings}
+        for lo in range(0, W, CHUNK):  # each chunk's bone motions once, for every candidate
+            sl = slice(lo, lo + CHUNK)
+            moved = np.einsum("hkij,wj->hwki", Ah, points[sl]) + th[:, None]  # (H, w, K, 3)
+            for name, weights in weightings.items():
+                dist[name][:, sl] = np.linalg.norm(np.einsum("wk,hwki->hwi", weights[sl], moved) - Yh[:, sl], axis=-1)
+        for name, d in dist.items():
             d = d[:, copies] * norm.extent  # every vertex, object units
             errors[name] = {"mean": float(d.mean()), "rms": float(np.sqrt((d * d).mean())),
                             "p95": float(np.percentile(d, 95)), "max": float(d.max())}
         chosen = min(errors, key=lambda name: errors[name]["rms"])  # what the fit minimizes
-    fitted = dict(options, kernel=cut)[chosen]
+    fitted = weightings[chosen]
     # Bones that move no vertex are dropped (nothing for an animator to key).
     bones = bones & (fitted.max(0) > 1e-3)
     fitted = np.where(bones, fitted, 0.0)

@@ -29,17 +29,21 @@ from .voxelize import blob_local_coords
 __all__ = ["SurfaceTracker", "blob_skinning", "carry_points", "skinning_weights", "weld_vertices"]
 
 
-def skinning_weights(points: torch.Tensor, rest: Blobs, c: float = 1.0) -> torch.Tensor:
+def skinning_weights(points: torch.Tensor, rest: Blobs, c: float = 1.0,
+                     active: torch.Tensor | None = None) -> torch.Tensor:
     """Rest kernel weights normalized over blobs, w̄_j = w_j / Σ_k w_k.
 
     Computed as a softmax of log-weights, so points far from every blob (whose weights all
-    underflow) still get the blob whose kernel reaches them best instead of NaN.
+    underflow) still get the blob whose kernel reaches them best instead of NaN. ``active``
+    (K,) bool: only these blobs take weight (the others get exactly 0).
 
     Shapes: points (V, 3) with rest (1, K) -> (V, K); or batched, (B, V, 3) with (B, K) -> (B, V, K)
     """
     batched = points.dim() == 3
     local = blob_local_coords(points, rest.x.to(points), rest.r.to(points), rest.s.to(points))  # (B, V, K, 3)
     log_w = torch.log(rest.o.to(points).clamp_min(1e-12))[:, None] - c * (local * local).sum(-1)  # (B, V, K)
+    if active is not None:
+        log_w = log_w.masked_fill(~torch.as_tensor(active, dtype=torch.bool, device=log_w.device), -torch.inf)
     w = torch.softmax(log_w, dim=-1)
     return w if batched else w[0]
 

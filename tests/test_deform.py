@@ -141,3 +141,24 @@ def test_tracking_keeps_a_gltf_characters_split_vertices_together_and_folds_noth
         flipped_by_skin = (normals(skinned) * rest_normals).sum(1) < 0
         folded = ((normals(out) * normals(skinned)).sum(1) < 0) & real & ~flipped_by_skin
         assert folded.sum() == 0
+
+
+def test_skinning_weights_can_leave_blobs_out():
+    """``active``: only those blobs take weight, each row still sums to one, even for points
+    that no active kernel reaches (their nearest active blob takes it all)."""
+    import torch
+
+    from canor_core import Blobs
+    from canor_core.deform import skinning_weights
+
+    K = 4
+    blobs = Blobs(x=torch.tensor([[[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]]]),
+                  r=torch.tensor([[1.0, 0, 0, 0]]).expand(1, K, 4), s=torch.full((1, K, 1), 0.1),
+                  o=torch.full((1, K), 0.5), f=torch.zeros(1, K, 8))
+    points = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [50.0, 0, 0]])
+    active = torch.tensor([True, False, True, True])
+    w = skinning_weights(points, blobs, active=active)
+    assert torch.allclose(w.sum(-1), torch.ones(3)) and (w[:, 1] == 0).all()
+    assert w[1].argmax() in (0, 2) and w[2].argmax() == 3
+    assert torch.allclose(skinning_weights(points, blobs, active=torch.ones(K, dtype=torch.bool)),
+                          skinning_weights(points, blobs))
