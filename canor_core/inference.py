@@ -233,17 +233,30 @@ def surface_samples(shape: ShapeInput, n: int, seed: int) -> np.ndarray:
         return vertices[rng.choice(vertices.shape[0], n, replace=vertices.shape[0] < n)]
     if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise InputError("the mesh's faces must be triangles indexing its vertices")
-    tri = vertices[faces]  # (F, 3, 3)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    total = area.sum()
-    if not total > 0:
+    tri, cross = _triangles(vertices, faces)
+    if not np.linalg.norm(cross, axis=1).sum() > 0:
         raise InputError("the mesh is degenerate: its faces have zero total area")
-    face = rng.choice(len(area), n, p=area / total)
+    return _area_samples(tri, cross, n, rng)[0]
+
+
+def _triangles(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Corners and edge cross products of a mesh's triangles (twice the area, along the normal).
+    Shapes: (V, 3), (F, 3) -> (F, 3, 3), (F, 3)"""
+    tri = vertices[faces]
+    return tri, np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+
+
+def _area_samples(tri: np.ndarray, cross: np.ndarray, n: int,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n points uniform over the triangles' area, and the triangle of each; the total area
+    must be positive. Shapes: (F, 3, 3), (F, 3) -> (n, 3), (n,)"""
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    face = rng.choice(len(area), n, p=area / area.sum())
     u, v = rng.random((2, n))
     flip = u + v > 1
     u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
     t = tri[face]
-    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    return t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0]), face
 
 
 MODELS_DIR = Path(__file__).parent / "models"
@@ -256,19 +269,13 @@ def mesh_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, n_s
     whose normals all point in reads the same. Works on open and multi-piece meshes, cost
     independent of the face count. Shapes: (V, 3), (F, 3), points (Q, 3) -> bool (Q,)"""
     verts = _finite_array(vertices, "mesh vertices", (-1, 3))
-    faces = np.asarray(faces, np.int64).reshape(-1, 3)
-    mesh = trimesh.Trimesh(verts, faces, process=False)
-    area = mesh.area_faces
-    if not len(faces) or not area.sum() > 0:
+    tri, cross = _triangles(verts, np.asarray(faces, np.int64).reshape(-1, 3))
+    double_area = np.linalg.norm(cross, axis=1)
+    if not len(tri) or not double_area.sum() > 0:
         raise InputError("the mesh has no faces of non-zero area: nothing has an inside")
-    rng = np.random.default_rng(seed)
-    face = rng.choice(len(faces), size=n_samples, p=area / area.sum())
-    u, v = rng.random((2, n_samples))
-    flip = u + v > 1
-    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
-    tri = verts[faces[face]]  # (S, 3, 3)
-    samples = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
-    area_normals = mesh.face_normals[face] * (area.sum() / n_samples)
+    samples, face = _area_samples(tri, cross, n_samples, np.random.default_rng(seed))
+    unit = cross[face] / double_area[face, None]  # (S, 3): a sampled face has non-zero area
+    area_normals = unit * (0.5 * double_area.sum() / n_samples)
     w = point_winding_number(*(torch.as_tensor(a, dtype=torch.float32) for a in (points, samples, area_normals)))
     return (w.abs() > 0.5).numpy()
 
