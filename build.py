@@ -109,27 +109,28 @@ def write_lock(platform: str, path: Path, pip_args: list[str], requirements: lis
                  "--python-version", "3.11", "--generate-hashes", "--no-header", "--quiet",
                  *(f"--no-emit-package={p}" for p in sorted(BUNDLED_BY_BLENDER)), "-o", str(path)])
         body = path.read_text()
-        path.write_text(f"# Wheels of the CANOR extension for Blender on {platform} (Python 3.11), with their hashes.\n"
-                        f"# Written by `python build.py --lock --platform {platform}` (uv); do not edit by hand.\n"
-                        + body)
-        print(f"locked {body.count('==')} packages for {platform} in {path}")
-        return path
+        return _write_lock_file(path, platform, " (uv)", body, f"{body.count('==')} packages")
     if platform.startswith("linux"):  # the CPU build carries the +cpu label on the PyTorch index
         reqs = [r + "+cpu" if r.startswith("torch==") and "+" not in r else r for r in reqs]
     with tempfile.TemporaryDirectory() as tmp:
         _pip_download(platform, Path(tmp), [*pip_args, *reqs])
         lines = []
-        for wheel in sorted(Path(tmp).glob("*.whl"), key=lambda w: _wheel_pin(w)):
+        for wheel in sorted(Path(tmp).glob("*.whl"), key=_wheel_pin):
             name, version = _wheel_pin(wheel)
             if name in BUNDLED_BY_BLENDER:
                 continue
             digest = hashlib.sha256(wheel.read_bytes()).hexdigest()
             lines.append(f"{name}=={version} --hash=sha256:{digest}")
     path.parent.mkdir(parents=True, exist_ok=True)
+    return _write_lock_file(path, platform, "", "\n".join(lines) + "\n", f"{len(lines)} wheels")
+
+
+def _write_lock_file(path: Path, platform: str, by: str, body: str, what: str) -> Path:
+    """A lock's pins under the header saying what wrote them (``by``: " (uv)" or "")."""
     path.write_text(f"# Wheels of the CANOR extension for Blender on {platform} (Python 3.11), with their hashes.\n"
-                    f"# Written by `python build.py --lock --platform {platform}`; do not edit by hand.\n"
-                    + "\n".join(lines) + "\n")
-    print(f"locked {len(lines)} wheels for {platform} in {path}")
+                    f"# Written by `python build.py --lock --platform {platform}`{by}; do not edit by hand.\n"
+                    + body)
+    print(f"locked {what} for {platform} in {path}")
     return path
 
 

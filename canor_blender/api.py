@@ -13,6 +13,7 @@ scaling an empty resizes that part.
 from __future__ import annotations
 
 import colorsys
+import contextlib
 import json
 import math
 import os
@@ -443,6 +444,21 @@ def _attach_mesh_cache(obj: bpy.types.Object, path: Path, frame_start: int) -> N
         obj.modifiers.move(index, 0)  # first: the user's modifiers apply to the re-posed mesh
 
 
+@contextlib.contextmanager
+def kept_selection() -> Iterator[bpy.types.ViewLayer]:
+    """For code that has to select objects (exporters, edit mode): the view layer's selection
+    and active object are put back as they were on the way out, whatever happens."""
+    view_layer = bpy.context.view_layer
+    active = view_layer.objects.active
+    selected = {o.name for o in view_layer.objects if o.select_get()}
+    try:
+        yield view_layer
+    finally:
+        for o in view_layer.objects:
+            o.select_set(o.name in selected)
+        view_layer.objects.active = active
+
+
 def _write_alembic(scene: bpy.types.Scene, path: Path, frames: range, meshes: list) -> None:
     """Per-frame meshes of changing topology -> one Alembic file, through Blender's exporter:
     a temporary object whose mesh is rebuilt in a frame_change_pre handler."""
@@ -457,27 +473,23 @@ def _write_alembic(scene: bpy.types.Scene, path: Path, frames: range, meshes: li
         if m is not None:
             fill_mesh(me, m.vertices, m.faces)
 
-    selected = [o for o in scene.objects if o.select_get()]
-    active = bpy.context.view_layer.objects.active
     current = scene.frame_current
     bpy.app.handlers.frame_change_pre.append(rebuild)
-    try:
-        for o in selected:
-            o.select_set(False)
-        tmp_obj.select_set(True)
-        with cache.atomic_path(path) as tmp:
-            result = bpy.ops.wm.alembic_export(filepath=tmp, start=frames.start, end=frames.stop - 1,
-                                               selected=True, as_background_job=False, evaluation_mode="RENDER")
-            if "FINISHED" not in result or os.path.getsize(tmp) == 0:
-                raise RigError(f"Blender's Alembic exporter failed for {path}")
-    finally:
-        bpy.app.handlers.frame_change_pre.remove(rebuild)
-        bpy.data.objects.remove(tmp_obj)
-        bpy.data.meshes.remove(me)
-        for o in selected:
-            o.select_set(True)
-        bpy.context.view_layer.objects.active = active
-        scene.frame_set(current)
+    with kept_selection() as view_layer:
+        try:
+            for o in view_layer.objects:
+                o.select_set(o == tmp_obj)
+            with cache.atomic_path(path) as tmp:
+                result = bpy.ops.wm.alembic_export(filepath=tmp, start=frames.start, end=frames.stop - 1,
+                                                   selected=True, as_background_job=False,
+                                                   evaluation_mode="RENDER")
+                if "FINISHED" not in result or os.path.getsize(tmp) == 0:
+                    raise RigError(f"Blender's Alembic exporter failed for {path}")
+        finally:
+            bpy.app.handlers.frame_change_pre.remove(rebuild)
+            bpy.data.objects.remove(tmp_obj)
+            bpy.data.meshes.remove(me)
+            scene.frame_set(current)
 
 
 def _attach_remesh(root: bpy.types.Object, path: Path) -> bpy.types.Object:

@@ -14,6 +14,7 @@ bake reads it).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Callable
@@ -54,22 +55,16 @@ def _spread_frames(frames: range, n: int) -> list[int]:
 
 
 def _edit_bones(obj: bpy.types.Object, build: Callable[[bpy.types.Armature], None]) -> None:
-    """Run ``build`` on the armature in edit mode (the only way to make bones), then back."""
-    view_layer = bpy.context.view_layer
-    active, selected = view_layer.objects.active, [o for o in view_layer.objects if o.select_get()]
-    if active is not None and active.mode != "OBJECT":
-        bpy.ops.object.mode_set(mode="OBJECT")
-    view_layer.objects.active = obj
-    obj.select_set(True)
-    bpy.ops.object.mode_set(mode="EDIT")
-    try:
-        build(obj.data)
-    finally:
-        bpy.ops.object.mode_set(mode="OBJECT")
-        obj.select_set(False)
-        for o in selected:
-            o.select_set(True)
-        view_layer.objects.active = active
+    """Run ``build`` on the armature in edit mode (the only way to make bones), then back to
+    object mode (the caller has left any other mode first)."""
+    with api.kept_selection() as view_layer:
+        view_layer.objects.active = obj
+        obj.select_set(True)
+        bpy.ops.object.mode_set(mode="EDIT")
+        try:
+            build(obj.data)
+        finally:
+            bpy.ops.object.mode_set(mode="OBJECT")
 
 
 def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None = None,
@@ -215,10 +210,9 @@ def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, mesh_wor
         for path in ("location", "rotation_quaternion", "scale"):
             pb.keyframe_insert(path, frame=frame, group=pb.name)
 
-    current = scene.frame_current
     progress = cache.Progress(f"keying '{obj.name}'", len(frames))
-    try:
-        for i, (f, pose) in enumerate(api.frame_poses(scene, root, frames)):
+    with contextlib.closing(api.frame_poses(scene, root, frames)) as poses:  # puts the frame back
+        for i, (f, pose) in enumerate(poses):
             key(pose_bones[ROOT_BONE], Matrix.Identity(4) if follow_inverse is None
                 else to_mesh @ root.matrix_world @ follow_inverse @ mesh_world, f)
             rest_m, posed_m = bone_frames(rig, rigger, pose)
@@ -227,8 +221,6 @@ def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, mesh_wor
                 basis = np.linalg.inv(rest[k]) @ motion[k] @ rest[k]
                 key(pose_bones[bone_name(k)], Matrix(basis.tolist()), f)
             progress(i + 1)
-    finally:
-        scene.frame_set(current)
 
 
 def _delete_armature(obj: bpy.types.Object) -> None:
@@ -245,7 +237,8 @@ def _undo_skin(source: bpy.types.Object, groups: list[str]) -> None:
     mod = source.modifiers.get(ARMATURE_MODIFIER)
     if mod is not None:
         source.modifiers.remove(mod)
-    for group in [g for g in source.vertex_groups if g.name in set(groups)]:
+    names = set(groups)
+    for group in [g for g in source.vertex_groups if g.name in names]:
         source.vertex_groups.remove(group)
 
 
@@ -292,47 +285,43 @@ def export_rigged(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os
         raise api.RigError(f"folder {path.parent} does not exist")
     frame_start = scene.frame_start if frame_start is None else frame_start
     frame_end = scene.frame_end if frame_end is None else frame_end
-    view_layer = bpy.context.view_layer
-    active, selected = view_layer.objects.active, [o for o in view_layer.objects if o.select_get()]
     saved_range = scene.frame_start, scene.frame_end
     # The exporters skin a mesh that is a child of its armature; it is parented for the export
     # only, with a parent inverse that keeps its world transform and its own channels.
     parent, parent_inverse, basis = source.parent, source.matrix_parent_inverse.copy(), source.matrix_basis.copy()
     parent_type, parent_bone = source.parent_type, source.parent_bone
-    view_layer.update()
+    bpy.context.view_layer.update()
     above = source.matrix_world @ basis.inverted_safe()  # everything above the mesh's own channels
-    try:
-        for o in selected:
-            o.select_set(False)
-        source.parent = obj
-        source.parent_type = "OBJECT"
-        source.matrix_parent_inverse = obj.matrix_world.inverted_safe() @ above
-        source.matrix_basis = basis
-        source.select_set(True)
-        obj.select_set(True)
-        view_layer.objects.active = obj
-        scene.frame_start, scene.frame_end = frame_start, frame_end
-        with cache.atomic_path(path) as tmp:
-            if suffix == ".fbx":
-                if not hasattr(bpy.ops.export_scene, "fbx"):
-                    raise api.RigError("Blender's FBX exporter is not enabled; enable 'FBX format' or export .glb")
-                result = bpy.ops.export_scene.fbx(
-                    filepath=tmp, use_selection=True, add_leaf_bones=False, object_types={"ARMATURE", "MESH"},
-                    bake_anim=True, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False)
-            else:
-                result = bpy.ops.export_scene.gltf(
-                    filepath=tmp, export_format="GLB",
-                    use_selection=True, export_skins=True, export_animations=True,
-                    export_frame_range=True, export_apply=False, export_yup=True)
-            if "FINISHED" not in result or not os.path.getsize(tmp):
-                raise api.RigError(f"Blender's exporter failed for {path}")
-    finally:
-        source.parent = parent
-        source.parent_type, source.parent_bone = parent_type, parent_bone
-        source.matrix_parent_inverse = parent_inverse
-        source.matrix_basis = basis
-        scene.frame_start, scene.frame_end = saved_range
-        for o in view_layer.objects:
-            o.select_set(o in selected)
-        view_layer.objects.active = active
+    with api.kept_selection() as view_layer:
+        try:
+            for o in view_layer.objects:
+                o.select_set(False)
+            source.parent = obj
+            source.parent_type = "OBJECT"
+            source.matrix_parent_inverse = obj.matrix_world.inverted_safe() @ above
+            source.matrix_basis = basis
+            source.select_set(True)
+            obj.select_set(True)
+            view_layer.objects.active = obj
+            scene.frame_start, scene.frame_end = frame_start, frame_end
+            with cache.atomic_path(path) as tmp:
+                if suffix == ".fbx":
+                    if not hasattr(bpy.ops.export_scene, "fbx"):
+                        raise api.RigError("Blender's FBX exporter is not enabled; enable 'FBX format' or export .glb")
+                    result = bpy.ops.export_scene.fbx(
+                        filepath=tmp, use_selection=True, add_leaf_bones=False, object_types={"ARMATURE", "MESH"},
+                        bake_anim=True, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False)
+                else:
+                    result = bpy.ops.export_scene.gltf(
+                        filepath=tmp, export_format="GLB",
+                        use_selection=True, export_skins=True, export_animations=True,
+                        export_frame_range=True, export_apply=False, export_yup=True)
+                if "FINISHED" not in result or not os.path.getsize(tmp):
+                    raise api.RigError(f"Blender's exporter failed for {path}")
+        finally:
+            source.parent = parent
+            source.parent_type, source.parent_bone = parent_type, parent_bone
+            source.matrix_parent_inverse = parent_inverse
+            source.matrix_basis = basis
+            scene.frame_start, scene.frame_end = saved_range
     return path
