@@ -1,7 +1,9 @@
 import json
 
 import numpy as np
+import pytest
 import torch
+import trimesh
 
 from canor_core import Blobs, Rigger
 from canor_core.deform import blob_skinning
@@ -43,3 +45,17 @@ def test_evaluation_protocol_runs_and_reports_every_method(model):
     assert table.count("\n") == 4 and "**mean**" in table and "keep my mesh IoU" in table
     assert 0 <= row["keep_my_mesh"]["folds"] < 0.01 and result["mean"]["keep_my_mesh"]["folds"] >= 0
     json.dumps(result)
+
+
+def test_skin_parts_name_the_dominant_bone_of_the_nearest_weighted_vertex():
+    from training.evaluate import EvalFrame, SkinParts
+
+    box = trimesh.creation.box((2.0, 1.0, 1.0))
+    labels = np.where(box.vertices[:, 0] > 0, 1, 0)
+    labels[0] = -1  # a vertex no bone weighs is never the answer
+    frame = EvalFrame(box, lambda p: np.zeros(len(p), bool), skin=SkinParts(["left", "right"], labels))
+    points = np.array([[0.9, 0.4, 0.4], [-0.9, -0.4, 0.4], box.vertices[0] * 0.99])
+    assert frame.part_names == ["left", "right"]
+    assert frame.part_of(points).tolist() == [1, 0, 0]
+    with pytest.raises(ValueError, match="no ground-truth parts"):
+        EvalFrame(box, frame.inside).part_of(points)

@@ -73,6 +73,12 @@ def test_splits_hold_out_identities_and_longest_clips():
     assert [x.name for x in s["val"]] == ["A/idle"] and [x.name for x in s["train"]] == ["A/walk", "A/jump"]
     with pytest.raises(ValueError, match="not in the data"):
         split_mesh_sequences(seqs, ["C"])
+    # The paper's protocol: only unseen identities tested, their longest clips.
+    s = split_mesh_sequences(seqs, ["B"], test_clips=1, seen_test=False)
+    assert [x.name for x in s["test"]] == ["B/walk"]  # B/x is used nowhere
+    assert [x.name for x in s["val"]] == ["A/run"] and [x.name for x in s["train"]] == ["A/idle", "A/walk", "A/jump"]
+    with pytest.raises(ValueError, match="test identities"):
+        split_mesh_sequences(seqs, [], seen_test=False)
 
 
 @pytest.mark.skipif(not (DATA / "animals" / "Fox.glb").exists(), reason="shared data not present")
@@ -87,6 +93,10 @@ def test_animated_glb_clips_through_blender(tmp_path):
     walk = next(s for split in meshes.values() for s in split if s.name == "Fox/Walk")
     assert walk.vertices.shape[1] == 3752  # the Fox mesh without the bone-display Icosphere
     assert np.abs(walk.vertices[1] - walk.vertices[0]).max() > 1e-3  # clips are evaluated per frame
+    # The skin's dominant bones, for blob sanity: every vertex weighted, legs told apart.
+    assert walk.labels.shape == (3752,) and (walk.labels >= 0).all()
+    used = {walk.label_names[i] for i in np.unique(walk.labels)}
+    assert len(used) >= 12 and {"Head", "BackLeg.L", "BackLeg.R"} <= used, used
     pools = data.splits["train"][0]
     assert 0 < pools.near_occ.mean() < 1 and pools.grid_occ.max() > 0.3
 

@@ -117,6 +117,9 @@ def test_blob_sanity_measures_drift_from_the_parts_and_agreement_across_identiti
     assert glued["anchor_drift"]["worst_blob"] < 1e-9  # carried with its part: no drift
     assert glued["part_agreement"]["parts"] == ["head", "tail", "front_left_shin", "hind_right_shin"]
     assert glued["part_agreement"]["mean"] == 1.0
+    held = glued["parts_held"]
+    assert held["identities"] == 1 and held["per_identity"]["q"] == sorted(names[i] for i in anchors)
+    assert held["share"]["head"] == 1.0 and held["share"]["body"] == 0.0
     still = blob_sanity(_GluedRigger(frames, anchors, local, False), seq)
     assert still["anchor_drift"]["worst_blob"] > 0.02  # left behind while the legs swing
     assert "part_agreement" not in still

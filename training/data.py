@@ -278,27 +278,34 @@ def mesh_sequence_samples(seq, spec: SampleSpec, seed: int = 0) -> SequenceSampl
     return stack_frames(seq.name, frames, norm)
 
 
-def split_mesh_sequences(sequences: list, test_identities: Sequence[str]) -> dict[str, list]:
-    """Hold out whole identities for test, and the longest clip of every other identity;
-    the second-longest clip of each remaining identity validates; the rest trains."""
+def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_clips: int | None = None,
+                         seen_test: bool = True) -> dict[str, list]:
+    """Hold out whole identities for test (their ``test_clips`` longest clips, or all; the
+    rest of a held-out identity is used nowhere), and the longest clip of every other
+    identity (unless ``seen_test`` is off, the paper's protocol of unseen identities only);
+    the next-longest clip of each remaining identity validates; the rest trains."""
     by_identity: dict[str, list] = {}
     for s in sequences:
         by_identity.setdefault(s.identity, []).append(s)
     missing = sorted(set(test_identities) - set(by_identity))
     if missing:
         raise ValueError(f"test identities {missing} are not in the data ({sorted(by_identity)})")
+    if not seen_test and not test_identities:
+        raise ValueError("seen_test off needs test identities, or the test split is empty")
     splits: dict[str, list] = {"train": [], "val": [], "test": []}
     for identity, seqs in sorted(by_identity.items()):
         seqs = sorted(seqs, key=lambda s: (-s.n_frames, s.name))
         if identity in test_identities:
-            splits["test"] += seqs
+            splits["test"] += seqs[:test_clips]
             continue
-        splits["test"].append(seqs[0])
-        if len(seqs) > 2:
-            splits["val"].append(seqs[1])
-            splits["train"] += seqs[2:]
-        else:
+        if seen_test:
+            splits["test"].append(seqs[0])
+            seqs = seqs[1:]
+        if len(seqs) > 1:
+            splits["val"].append(seqs[0])
             splits["train"] += seqs[1:]
+        else:
+            splits["train"] += seqs
     if not splits["train"]:
         raise ValueError("no sequences left to train on after holding out the test split")
     return splits
@@ -306,10 +313,12 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str]) -> dic
 
 def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str] = (), frame_step: int = 1,
                        max_frames: int | None = None, spec: SampleSpec | None = None,
+                       test_clips: int | None = None, seen_test: bool = True,
                        cache_dir: str | os.PathLike | None = "runs/cache", log: Callable[[str], None] = print
                        ) -> tuple[CategoryData, dict[str, list]]:
     """A category folder of real sequences, preprocessed (cached per sequence and settings)
-    and split. Returns the sample pools and the mesh sequences of each split."""
+    and split (``split_mesh_sequences``). Returns the sample pools and the mesh sequences of
+    each split."""
     from .mesh_io import iter_category
 
     spec = spec or SampleSpec()
@@ -317,11 +326,12 @@ def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str]
     meshes = list(iter_category(folder, frame_step, max_frames, log=log))
     if not meshes:
         raise ValueError(f"{folder}: no readable sequences")
-    mesh_splits = split_mesh_sequences(meshes, test_identities)
+    mesh_splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test)
     log(f"[data] {folder.name}: {len(meshes)} sequences of {len({m.identity for m in meshes})} identities ("
         + ", ".join(f"{k} {len(v)}" for k, v in mesh_splits.items()) + ")")
     splits: dict[str, list[SequenceSamples]] = {}
     done = 0
+    n_used = sum(len(v) for v in mesh_splits.values())
     for split, seqs in mesh_splits.items():
         splits[split] = []
         for seq in seqs:
@@ -330,6 +340,6 @@ def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str]
                     if cache_dir is not None else None)
             splits[split].append(cached(path, lambda seq=seq: mesh_sequence_samples(seq, spec)))
             done += 1
-            if done % 10 == 0 or done == len(meshes):
-                log(f"[data] {done}/{len(meshes)} sequences ready")
+            if done % 10 == 0 or done == n_used:
+                log(f"[data] {done}/{n_used} sequences ready")
     return CategoryData(folder.name, splits), mesh_splits

@@ -33,7 +33,7 @@ from canor_core.deform import blob_skinning
 from canor_core.inference import Normalization, surface_samples
 
 from .data import SampleSpec, sdf_frame_mesh
-from .geometry import winding_inside
+from .geometry import nearest_parts, winding_inside
 from .metrics import CHAMFER_POINTS, IOU_POINTS, chamfer, iou_points, volumetric_iou
 from .procedural import CATEGORIES, longest_test_sequences, split_identities
 
@@ -52,10 +52,36 @@ class FrameParts:
 
 
 @dataclass
+class SkinParts:
+    """Ground-truth parts of a skinned frame: each vertex's dominant bone, from the file's
+    skin (``MeshSequence.labels``). Measurement only."""
+    names: list[str]
+    labels: np.ndarray  # (V,) index into names; -1: no bone weighs the vertex
+
+
+@dataclass
 class EvalFrame:
     mesh: trimesh.Trimesh  # object space
     inside: Callable[[np.ndarray], np.ndarray]  # object-space points -> bool
-    parts: FrameParts | None = None  # procedural frames only
+    parts: FrameParts | None = None  # procedural frames
+    skin: SkinParts | None = None  # skinned real frames
+
+    @property
+    def part_names(self) -> list[str] | None:
+        return self.parts.names if self.parts is not None else self.skin.names if self.skin is not None else None
+
+    def part_of(self, points: np.ndarray) -> np.ndarray:
+        """The ground-truth part each object-space point (K, 3) sits on -> (K,) indices into
+        ``part_names``: the nearest part segment (procedural), or the dominant bone of the
+        nearest weighted vertex (skinned)."""
+        if self.parts is not None:
+            return nearest_parts(points, self.parts.segments)
+        if self.skin is None:
+            raise ValueError("this frame has no ground-truth parts")
+        weighted = np.flatnonzero(self.skin.labels >= 0)
+        verts = np.asarray(self.mesh.vertices)[weighted]
+        nearest = np.linalg.norm(verts[None] - np.asarray(points)[:, None], axis=-1).argmin(1)
+        return self.skin.labels[weighted[nearest]]
 
 
 @dataclass
@@ -96,14 +122,17 @@ def procedural_identity_frames(category: str, n_identities: int, mesh_res: int =
 
 
 def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max_frames: int | None = None,
-                        log=print) -> list[EvalSequence]:
+                        log=print, test_clips: int | None = None, seen_test: bool = True) -> list[EvalSequence]:
     """The test split of a real category folder (see ``training.data.split_mesh_sequences``)."""
     from .data import load_mesh_category
-    _, splits = load_mesh_category(data_dir, test_identities, frame_step, max_frames, log=log)
+    _, splits = load_mesh_category(data_dir, test_identities, frame_step, max_frames, log=log,
+                                   test_clips=test_clips, seen_test=seen_test)
     out = []
     for seq in splits["test"]:
+        skin = SkinParts(list(seq.label_names), seq.labels) if seq.labels is not None else None
         frames = [seq.frame(t) for t in range(seq.n_frames)]
-        out.append(EvalSequence(seq.name, [EvalFrame(m, lambda p, m=m: winding_inside(m, p)) for m in frames]))
+        out.append(EvalSequence(seq.name, [EvalFrame(m, lambda p, m=m: winding_inside(m, p), skin=skin)
+                                           for m in frames]))
     return out
 
 
@@ -113,7 +142,8 @@ def run_test_sequences(train_config: dict, log=print, limit: int | None = None) 
     tc = train_config
     if tc.get("data_dir"):
         return mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
-                                   tc.get("max_frames"), log=log)[:limit]
+                                   tc.get("max_frames"), log=log, test_clips=tc.get("test_clips"),
+                                   seen_test=tc.get("test_seen_clips", True))[:limit]
     return procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
                                      tc.get("max_frames"), limit=limit)
 

@@ -31,7 +31,7 @@ from canor_core.deform import blob_skinning
 from canor_core.inference import Normalization
 
 from .evaluate import EvalSequence, procedural_frame
-from .geometry import nearest_parts, winding_inside
+from .geometry import winding_inside
 from .metrics import volumetric_iou
 from .procedural import CATEGORIES
 
@@ -83,9 +83,9 @@ def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_poin
     radii = rig.blobs.to_numpy()["s"][0].astype(np.float64).ravel()  # normalized units
     blob_info = {"radius_min": float(radii.min()), "radius_median": float(np.median(radii)),
                  "radius_max": float(radii.max())}
-    if source.parts is not None:  # which parts hold a blob at rest (a blob centre nearest to it)
-        held = set(nearest_parts(rig.rest_pose().location, source.parts.segments).tolist())
-        blob_info["parts_held"] = [name for i, name in enumerate(source.parts.names) if i in held]
+    if source.part_names is not None:  # which parts hold a blob at rest (a blob centre nearest to it)
+        held = set(source.part_of(rig.rest_pose().location).tolist())
+        blob_info["parts_held"] = [name for i, name in enumerate(source.part_names) if i in held]
     targets = sorted(set(np.linspace(1, len(seq.frames) - 1, n_targets).round().astype(int).tolist()))
     rows = []
     rest_verts = norm.to_normalized(src_v)
@@ -118,7 +118,7 @@ def gauges(rigger: Rigger, sequences: list[EvalSequence], n_targets: int = 4, lo
     out = {"sequences": rows, "mean": {k: float(np.mean([r[k] for r in rows.values()])) for k in keys}}
     held = [r["parts_held"] for r in rows.values() if "parts_held" in r]
     if held:  # the share of identities on which each part holds a blob (blob sanity)
-        names = sequences[0].frames[0].parts.names
+        names = sequences[0].frames[0].part_names
         out["parts_held"] = {name: float(np.mean([name in h for h in held])) for name in names}
     return out
 

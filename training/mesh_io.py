@@ -39,6 +39,10 @@ class MeshSequence:
     identity: str  # e.g. "Fox"
     vertices: np.ndarray
     faces: np.ndarray
+    # Each vertex's dominant bone (index into ``label_names``; -1: no weight), read from the
+    # file's skin where it has one. For measuring blob sanity only: never a training signal.
+    labels: np.ndarray | None = None
+    label_names: tuple[str, ...] = ()
 
     @property
     def n_frames(self) -> int:
@@ -55,7 +59,13 @@ class MeshSequence:
             raise SequenceError(f"{self.name}: faces are empty or index past the {v.shape[1]} vertices")
         if not np.all(np.isfinite(v)):
             raise SequenceError(f"{self.name}: vertices contain NaN or infinite values")
+        if self.labels is not None and self.labels.shape != (v.shape[1],):
+            raise SequenceError(f"{self.name}: {self.labels.shape} part labels for {v.shape[1]} vertices")
         return self
+
+    def keep_frames(self, frame_step: int, max_frames: int | None) -> MeshSequence:
+        return MeshSequence(self.name, self.identity, self.vertices[::frame_step][:max_frames], self.faces,
+                            self.labels, self.label_names)
 
 
 # --- DeformingThings4D .anime ---------------------------------------------------------------
@@ -168,6 +178,24 @@ def read_animated_file(path: str | Path, frame_step: int = 1, max_frames: int | 
             o.evaluated_get(depsgraph).to_mesh_clear()
         return np.concatenate(out)
 
+    def skin_labels() -> tuple[np.ndarray | None, tuple[str, ...]]:
+        """Each vertex's heaviest deforming vertex group (the glTF and FBX importers name them
+        after the bones), over the meshes' shared list of names."""
+        names: dict[str, int] = {}
+        out = []
+        for o in meshes:
+            bones = {b.name for m in o.modifiers if m.type == "ARMATURE" and m.object for b in m.object.data.bones}
+            groups = [names.setdefault(g.name, len(names)) if g.name in bones else -1 for g in o.vertex_groups]
+            labels = np.full(len(o.data.vertices), -1, np.int64)
+            for v in o.data.vertices:
+                weighted = [(g.weight, groups[g.group]) for g in v.groups if groups[g.group] >= 0 and g.weight > 0]
+                if weighted:
+                    labels[v.index] = max(weighted)[1]
+            out.append(labels)
+        if not names:
+            return None, ()
+        return np.concatenate(out), tuple(names)
+
     def world_vertices() -> np.ndarray:
         depsgraph = bpy.context.evaluated_depsgraph_get()
         out = []
@@ -184,6 +212,7 @@ def read_animated_file(path: str | Path, frame_step: int = 1, max_frames: int | 
 
     sequences = []
     faces = None
+    labels, label_names = skin_labels()
     for action in actions:
         for o in animated:
             o.animation_data.action = action
@@ -198,9 +227,12 @@ def read_animated_file(path: str | Path, frame_step: int = 1, max_frames: int | 
             verts.append(world_vertices())
         if faces is None:
             faces = triangles()
+            if labels is not None and len(labels) != verts[0].shape[0]:  # a modifier changed the vertices
+                labels, label_names = None, ()
         if len({v.shape for v in verts}) != 1:
             raise SequenceError(f"{path}: clip {action.name} changes vertex count between frames")
-        sequences.append(MeshSequence(f"{path.stem}/{action.name}", path.stem, np.stack(verts), faces))
+        sequences.append(MeshSequence(f"{path.stem}/{action.name}", path.stem, np.stack(verts), faces,
+                                      labels, label_names))
     return [s.validate() for s in sequences]
 
 
@@ -215,11 +247,9 @@ def iter_category(folder: str | Path, frame_step: int = 1, max_frames: int | Non
     for item in sorted(folder.iterdir()):
         try:
             if item.is_dir():
-                seq = read_frame_folder(item)
-                yield MeshSequence(seq.name, seq.identity, seq.vertices[::frame_step][:max_frames], seq.faces)
+                yield read_frame_folder(item).keep_frames(frame_step, max_frames)
             elif item.suffix.lower() == ".anime":
-                seq = read_anime(item)
-                yield MeshSequence(seq.name, seq.identity, seq.vertices[::frame_step][:max_frames], seq.faces)
+                yield read_anime(item).keep_frames(frame_step, max_frames)
             elif item.suffix.lower() in BLENDER_SUFFIXES:
                 yield from read_animated_file(item, frame_step, max_frames)
         except SequenceError as exc:

@@ -58,8 +58,11 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
       nearest ground-truth part's rigid frame for procedural frames (``EvalFrame.parts``),
       else the nearest source vertex, for sequences whose frames share the source's vertices
       (skinned clips);
-    * part agreement, across identities (``identities``: one frame per identity with parts):
-      for each blob the share of identities where it sits on its most common part.
+    * parts held: on each test identity with ground-truth parts (procedural parts, or the
+      dominant bones of a skinned file), the parts nearest a blob centre at rest;
+    * part agreement, across identities (``identities``: one frame per identity with parts;
+      default the test identities' first sources): for each blob the share of identities
+      where it sits on its most common part.
     """
     opacity, drift = [], []
     for seq in sequences:
@@ -94,9 +97,24 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
         out["anchor_drift"] = {"mean": float(d.mean()), "median_blob": float(np.median(per_blob)),
                                "worst_blob": float(per_blob.max()), "frames": int(d.shape[0]),
                                "anchor": "part" if sequences[0].frames[0].parts is not None else "vertex"}
+    # Ground-truth parts (procedural parts, or the skin's dominant bones): which parts hold a
+    # blob at rest on each test identity (its first test source), and does a blob keep its part
+    # across identities.
+    first_of: dict[str, EvalFrame] = {}
+    for seq in sequences:
+        first_of.setdefault(seq.name.rsplit("/", 1)[0], seq.frames[0])
+    sources = {k: f for k, f in first_of.items() if f.part_names is not None}
+    if sources:
+        held = {k: sorted({f.part_names[i] for i in f.part_of(rigger.rig(f.mesh).rest_pose().location)})
+                for k, f in sources.items()}
+        names = sorted({n for f in sources.values() for n in f.part_names})
+        out["parts_held"] = {"identities": len(held), "share": {n: float(np.mean([n in h for h in held.values()]))
+                                                                for n in names},
+                             "per_identity": held}
+    identities = identities or (list(sources.values()) if len(sources) > 1 else None)
     if identities:
-        names = identities[0].parts.names
-        anchors = np.stack([nearest_parts(rigger.rig(f.mesh).rest_pose().location, f.parts.segments)
+        names = sorted({n for f in identities for n in f.part_names})  # skins may list different bones
+        anchors = np.stack([[names.index(f.part_names[i]) for i in f.part_of(rigger.rig(f.mesh).rest_pose().location)]
                             for f in identities])  # (identities, K)
         modes = [np.bincount(col, minlength=len(names)).argmax() for col in anchors.T]
         share = (anchors == np.array(modes)[None]).mean(0)  # (K,)
@@ -192,6 +210,13 @@ def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict
                        f"of identities on average (least consistent blob {100 * agree['min_blob']:.0f}%). "
                        "Parts by blob: "
                        + ", ".join(f"{k} {part}" for k, part in enumerate(agree["parts"])) + ".")
+    held = sanity.get("parts_held")
+    if held:
+        truth = ("the skin: each vertex's dominant bone, read to measure only" if cfg.get("data_dir")
+                 else "the generator's parts")
+        drift_line += (f"\n* Parts holding a blob at rest (a blob centre nearest to the part; ground truth from "
+                       f"{truth}), share of {held['identities']} test identities: "
+                       + ", ".join(f"{n} {100 * v:.0f}%" for n, v in held["share"].items()) + ".")
     total_steps = sum(r["train_config"]["steps"] for r in chain)
     warm = ""
     if len(chain) > 1:

@@ -46,6 +46,8 @@ class TrainConfig:
     data_dir: str | None = None  # or a folder of real sequences (training.mesh_io); then category = its name
     test_identities: list = field(default_factory=list)  # real data: identities held out whole for test
     frame_step: int = 1  # real data: keep every n-th frame of each clip
+    test_clips: int | None = None  # real data: a held-out identity's longest clips tested (None: all)
+    test_seen_clips: bool = True  # real data: every other identity's longest clip is also tested
     n_identities: int = 20  # identities generated; split 80/10/10 by identity
     sequences_per_identity: int | None = None  # default: the category's own count
     max_frames: int | None = 24  # frames kept per sequence (None: all)
@@ -255,6 +257,7 @@ def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) ->
 def load_data(cfg: TrainConfig, log=print) -> CategoryData:
     if cfg.data_dir:
         data, _ = load_mesh_category(cfg.data_dir, cfg.test_identities, cfg.frame_step, cfg.max_frames,
+                                     test_clips=cfg.test_clips, seen_test=cfg.test_seen_clips,
                                      cache_dir=cfg.cache_dir, log=log)
         return data
     return load_procedural(cfg.category, cfg.n_identities, cfg.sequences_per_identity, cfg.max_frames,
