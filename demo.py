@@ -4,9 +4,12 @@
     python demo.py --model animals --mesh my_animal.obj --out out/demo
 
 Rigs the sample mesh with a bundled model through the Blender add-on's API, keyframes a few
-edits of its blobs (the lowest blob lifted, the highest turned, the most central one scaled
-up: category-agnostic edits an animator would make), bakes them onto the mesh (keep-my-mesh
-mode, PC2 + Mesh Cache modifier), and writes into ``--out``:
+edits of its blobs, bakes them onto the mesh (keep-my-mesh mode, PC2 + Mesh Cache modifier),
+and writes into ``--out``. The edits are what an animator would make: for a humanoid (the
+``characters`` model, or ``--edits humanoid``) an arm raised, a knee bent and the head
+turned, each a rotation of the blobs on that limb about its joint; for other shapes
+(``--edits generic``) the lowest blob lifted, the highest turned, the most central one
+scaled up. Written:
 
 * ``<mesh>_canor.blend``: the rig, its keyframes and the baked animation (open it in Blender);
 * ``<mesh>_<rig>.pc2``: the mesh cache; ``frames/*.obj``: the re-posed mesh at the keyframes;
@@ -23,11 +26,68 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-KEYFRAMES = (1, 9, 17, 25)  # rest, lifted, turned, scaled
+KEYFRAMES = (1, 9, 17, 25)  # rest, then one edit per keyframe
+
+
+@dataclass
+class Edit:
+    """Blobs rotated rigidly about a joint: location p -> pivot + R (p - pivot), rotation q -> R q."""
+    frame: int
+    what: str
+    blobs: list[int]
+    pivot: np.ndarray  # (3,)
+    axis: np.ndarray  # (3,) unit
+    angle: float  # radians
+
+    def rotation(self) -> np.ndarray:
+        x, y, z = self.axis
+        k = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+        return np.eye(3) + np.sin(self.angle) * k + (1 - np.cos(self.angle)) * k @ k
+
+    def moved(self, points: np.ndarray) -> np.ndarray:
+        return self.pivot + (np.asarray(points) - self.pivot) @ self.rotation().T
+
+
+def humanoid_edits(loc: np.ndarray, verts: np.ndarray) -> list[Edit]:
+    """Raise the left arm, bend the right knee, turn the head, for a standing character
+    (Z up, facing -Y, as Blender imports glTF; proportions measured on the Quaternius pack:
+    legs below a quarter of the height, arms beside the body from 0.15 to 0.6 of it, the head
+    above 0.62). Blobs (rest locations ``loc``, (K, 3)) are picked by where they sit on the
+    mesh ``verts`` (V, 3); an edit whose limb holds no blob is left out."""
+    lo, hi = verts.min(0), verts.max(0)
+    h, cx = hi[2] - lo[2], float(np.median(verts[:, 0]))
+    half_width = float(np.abs(verts[:, 0] - cx).max())
+    z = (loc[:, 2] - lo[2]) / h  # height fraction
+    side = (loc[:, 0] - cx) / half_width  # -1 .. 1 across the body
+    x_axis, y_axis, z_axis = np.eye(3)
+    edits = []
+
+    def toward(edit: Edit, tip: int, goal: np.ndarray) -> Edit:  # the sign that moves the tip toward goal
+        flipped = Edit(edit.frame, edit.what, edit.blobs, edit.pivot, edit.axis, -edit.angle)
+        return max((edit, flipped), key=lambda e: float(e.moved(loc[tip]) @ goal))
+
+    arm = np.flatnonzero((side > 0.45) & (z > 0.1) & (z < 0.65))
+    if len(arm):
+        shoulder = loc[arm[z[arm].argmax()]]
+        tip = int(arm[z[arm].argmin()])
+        edits.append(toward(Edit(KEYFRAMES[1], "left arm raised 120°", arm.tolist(), shoulder, y_axis,
+                                 np.radians(120)), tip, z_axis))
+    shin = np.flatnonzero((side < -0.05) & (side > -0.45) & (z < 0.14))
+    if len(shin):
+        knee = np.array([loc[shin, 0].mean(), loc[shin, 1].mean(), lo[2] + 0.14 * h])
+        tip = int(shin[z[shin].argmin()])
+        edits.append(toward(Edit(KEYFRAMES[2], "right knee bent 70°", shin.tolist(), knee, x_axis, np.radians(70)),
+                            tip, y_axis))  # the foot goes back
+    head = np.setdiff1d(np.flatnonzero(z > 0.62), arm)
+    if len(head):
+        neck = np.array([cx, loc[head, 1].mean(), lo[2] + 0.62 * h])
+        edits.append(Edit(KEYFRAMES[3], "head turned 45°", head.tolist(), neck, z_axis, np.radians(45)))
+    return edits
 
 
 def sample_mesh(model: str):
@@ -42,9 +102,9 @@ def sample_mesh(model: str):
     return trimesh.load(path, process=False), path.stem.replace(".sample", "")
 
 
-def edit_blobs(root, api) -> None:
+def edit_blobs(root, api, humanoid: bool = False, verts: np.ndarray | None = None) -> None:
     """Keyframe three edits of the rest pose at KEYFRAMES (object space of the mesh)."""
-    from mathutils import Quaternion
+    from mathutils import Matrix, Quaternion
 
     blobs = api.blobs_of(root)
     api.reset_pose(root)
@@ -53,6 +113,22 @@ def edit_blobs(root, api) -> None:
             b.keyframe_insert(path, frame=KEYFRAMES[0])
             b.keyframe_insert(path, frame=KEYFRAMES[-1] + 8)  # back to rest at the end
     loc = np.array([b.canor.rest_location[:] for b in blobs])
+    if humanoid:
+        edits = humanoid_edits(loc, verts)
+        for edit in edits:
+            turn = Matrix(edit.rotation().tolist()).to_quaternion()
+            for k in edit.blobs:
+                blobs[k].location = tuple(edit.moved(loc[k]))
+                blobs[k].rotation_quaternion = turn @ Quaternion(blobs[k].canor.rest_rotation)
+                blobs[k].keyframe_insert("location", frame=edit.frame)
+                blobs[k].keyframe_insert("rotation_quaternion", frame=edit.frame)
+            for k in edit.blobs:  # back at rest on the next edit's keyframe: one edit at a time
+                if edit.frame + 8 < KEYFRAMES[-1] + 8:
+                    blobs[k].location, blobs[k].rotation_quaternion = tuple(loc[k]), blobs[k].canor.rest_rotation
+                    blobs[k].keyframe_insert("location", frame=edit.frame + 8)
+                    blobs[k].keyframe_insert("rotation_quaternion", frame=edit.frame + 8)
+        print("[demo] edits: " + "; ".join(f"{e.what} (blobs {', '.join(map(str, e.blobs))})" for e in edits))
+        return
     height = float(np.ptp(loc[:, 2])) or 1.0
     low, high = int(loc[:, 2].argmin()), int(loc[:, 2].argmax())
     middle = int(np.linalg.norm(loc - loc.mean(0), axis=1).argmin())
@@ -131,6 +207,8 @@ def main(argv=None) -> int:
     parser.add_argument("--mesh", help="mesh file to re-pose (default: the model's bundled sample)")
     parser.add_argument("--out", default="out/demo")
     parser.add_argument("--no-render", action="store_true", help="skip the PNG strip")
+    parser.add_argument("--edits", choices=("auto", "humanoid", "generic"), default="auto",
+                        help="which edits to keyframe (auto: humanoid for the characters model)")
     parser.add_argument("--armature", action="store_true",
                         help="also convert the rig into an armature, render it and export a .glb")
     args = parser.parse_args(argv)
@@ -166,7 +244,8 @@ def main(argv=None) -> int:
         root = api.rig_object(obj, model)
         print(f"[demo] rigged '{name}' ({len(mesh.vertices):,} vertices) with model {model}: "
               f"{len(api.blobs_of(root))} blobs")
-        edit_blobs(root, api)
+        humanoid = args.edits == "humanoid" or (args.edits == "auto" and model == "characters")
+        edit_blobs(root, api, humanoid, np.asarray(mesh.vertices))
         api.export_poses(scene, root, out / "poses.json")
         cache = api.bake(scene, root)
     except api.RigError as exc:

@@ -82,6 +82,29 @@ def test_demo_converts_to_an_armature_and_exports_it(shipped, tmp_path):
     assert (out / "toy_armature.glb").stat().st_size > 0
 
 
+def test_humanoid_edits_raise_the_arm_bend_the_knee_and_turn_the_head():
+    import demo
+
+    rng = np.random.default_rng(0)
+
+    def box(lo, hi, n=400):
+        return rng.uniform(lo, hi, (n, 3))
+    body = np.concatenate([box((-0.3, -0.1, 0.25), (0.3, 0.1, 0.6)), box((0.5, -0.1, 0.15), (0.7, 0.1, 0.6)),
+                           box((-0.7, -0.1, 0.15), (-0.5, 0.1, 0.6)), box((0.1, -0.1, 0.0), (0.3, 0.1, 0.25)),
+                           box((-0.3, -0.1, 0.0), (-0.1, 0.1, 0.25)), box((-0.5, -0.3, 0.62), (0.5, 0.3, 1.0))])
+    loc = np.array([[0, 0, 0.45], [0.6, 0, 0.5], [0.6, 0, 0.25], [-0.6, 0, 0.4], [-0.2, 0, 0.07], [0.2, 0, 0.07],
+                    [0, 0, 0.8]])
+    arm, knee, head = demo.humanoid_edits(loc, body)
+    assert arm.blobs == [1, 2] and knee.blobs == [4] and head.blobs == [6]
+    raised = arm.moved(loc[arm.blobs])
+    assert raised[1, 2] > loc[1, 2] + 0.1 and np.allclose(raised[0], loc[1])  # hand above the shoulder
+    assert knee.moved(loc[4])[1] > 0.03  # the foot goes back (the character faces -Y)
+    turned = head.rotation() @ np.array([0, -1.0, 0])
+    assert np.allclose(head.moved(loc[6])[:2], loc[6, :2], atol=0.02) and abs(turned[0]) > 0.6  # the face turns sideways
+    no_arms = demo.humanoid_edits(loc[[0, 4, 5, 6]], body)
+    assert [e.what.split()[1] for e in no_arms] == ["knee", "turned"]
+
+
 class _GluedRigger:
     """A stand-in rigger whose blobs sit on fixed points of the parts (``glued``) or stay at
     their rest places (not glued), so blob sanity's answers are known."""
