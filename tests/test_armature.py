@@ -285,6 +285,7 @@ def test_exported_gltf_reimports_with_its_skin_and_animation(tmp_path, checkpoin
         assert 1 <= len([g for g in v.groups if g.weight > 0]) <= 4
     action = arms[0].animation_data.action
     assert tuple(round(x) for x in action.frame_range) == (1, 5)
+    assert [a.name for a in bpy.data.actions] == [action.name]  # the rig's animation only, no leftovers
     sc = bpy.context.scene
     sc.frame_set(3)
     got = world_vertices(imported)  # glTF splits vertices by normal: compare as point sets

@@ -126,3 +126,12 @@ def test_animated_blend_file_gives_one_sequence_per_action(tmp_path):
     assert up.n_frames == 5 and up.vertices.shape[1] == 8 and len(up.faces) == 12
     assert np.allclose(up.vertices[-1] - up.vertices[0], [0, 0, 1], atol=1e-5)  # clips do not blend
     assert np.allclose(side.vertices[-1] - side.vertices[0], [1, 0, 0], atol=1e-5)
+
+
+@pytest.mark.skipif(not (DATA / "animals" / "Fox.glb").exists(), reason="shared data not present")
+def test_census_tells_a_whole_body_from_a_file_missing_a_part():
+    from training.census import census
+
+    row = census(DATA / "animals" / "Fox.glb", ["Head", "BackLeg.L", "BackLeg.R"])
+    assert row["whole"] and row["clips"] == 12 and row["vertices"] == 3752 and min(row["parts"].values()) > 20
+    assert not census(DATA / "animals" / "Fox.glb", ["Head", "Wing.L"])["whole"]
