@@ -100,7 +100,8 @@ def test_humanoid_edits_raise_the_arm_bend_the_knee_and_turn_the_head():
     assert raised[1, 2] > loc[1, 2] + 0.1 and np.allclose(raised[0], loc[1])  # hand above the shoulder
     assert knee.moved(loc[4])[1] > 0.03  # the foot goes back (the character faces -Y)
     turned = head.rotation() @ np.array([0, -1.0, 0])
-    assert np.allclose(head.moved(loc[6])[:2], loc[6, :2], atol=0.02) and abs(turned[0]) > 0.6  # the face turns sideways
+    assert np.allclose(head.moved(loc[6])[:2], loc[6, :2], atol=0.02)
+    assert abs(turned[0]) > 0.6  # the face turns sideways
     no_arms = demo.humanoid_edits(loc[[0, 4, 5, 6]], body)
     assert [e.what.split()[1] for e in no_arms] == ["knee", "turned"]
 

@@ -27,7 +27,7 @@ def census(path: Path, parts: list[str]) -> dict:
     if seq.labels is None:
         raise SequenceError(f"{path}: no skin to read parts from")
     counts = np.bincount(seq.labels[seq.labels >= 0], minlength=len(seq.label_names))
-    by_name = dict(zip(seq.label_names, counts.tolist()))
+    by_name = dict(zip(seq.label_names, counts.tolist(), strict=True))
     per_part = {p: by_name.get(p, 0) for p in parts}
     return {"file": path.name, "vertices": seq.vertices.shape[1], "clips": len(clips), "parts": per_part,
             "whole": all(n > 0 for n in per_part.values())}
