@@ -279,7 +279,7 @@ def mesh_sequence_samples(seq, spec: SampleSpec, seed: int = 0) -> SequenceSampl
 
 
 def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_clips: int | None = None,
-                         seen_test: bool = True) -> dict[str, list]:
+                         seen_test: bool = True, need_train: bool = True) -> dict[str, list]:
     """Hold out whole identities for test (their ``test_clips`` longest clips, or all; the
     rest of a held-out identity is used nowhere), and the longest clip of every other
     identity (unless ``seen_test`` is off, the paper's protocol of unseen identities only);
@@ -306,7 +306,7 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
             splits["train"] += seqs[1:]
         else:
             splits["train"] += seqs
-    if not splits["train"]:
+    if need_train and not splits["train"]:
         raise ValueError("no sequences left to train on after holding out the test split")
     return splits
 

@@ -123,10 +123,14 @@ def procedural_identity_frames(category: str, n_identities: int, mesh_res: int =
 
 def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max_frames: int | None = None,
                         log=print, test_clips: int | None = None, seen_test: bool = True) -> list[EvalSequence]:
-    """The test split of a real category folder (see ``training.data.split_mesh_sequences``)."""
-    from .data import load_mesh_category
-    _, splits = load_mesh_category(data_dir, test_identities, frame_step, max_frames, log=log,
-                                   test_clips=test_clips, seen_test=seen_test)
+    """The test split of a real category folder (see ``training.data.split_mesh_sequences``):
+    the meshes only, no training pools; with ``seen_test`` off only the held-out identities'
+    files are read."""
+    from .data import split_mesh_sequences
+    from .mesh_io import iter_category
+    meshes = list(iter_category(data_dir, frame_step, max_frames, log=log,
+                                identities=None if seen_test else set(test_identities)))
+    splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test, need_train=False)
     out = []
     for seq in splits["test"]:
         skin = SkinParts(list(seq.label_names), seq.labels) if seq.labels is not None else None

@@ -239,12 +239,15 @@ def read_animated_file(path: str | Path, frame_step: int = 1, max_frames: int | 
 # --- a category folder -----------------------------------------------------------------------
 
 def iter_category(folder: str | Path, frame_step: int = 1, max_frames: int | None = None,
-                  log: Callable[[str], None] = print) -> Iterator[MeshSequence]:
-    """Every readable sequence of a category folder; bad items are reported and skipped."""
+                  log: Callable[[str], None] = print, identities: set[str] | None = None) -> Iterator[MeshSequence]:
+    """Every readable sequence of a category folder (of ``identities`` only, when given: item
+    names without their suffix); bad items are reported and skipped."""
     folder = Path(folder)
     if not folder.is_dir():
         raise SequenceError(f"{folder}: not a folder")
     for item in sorted(folder.iterdir()):
+        if identities is not None and (item.name if item.is_dir() else item.stem) not in identities:
+            continue
         try:
             if item.is_dir():
                 yield read_frame_folder(item).keep_frames(frame_step, max_frames)
