@@ -60,6 +60,9 @@ def humanoid_edits(loc: np.ndarray, verts: np.ndarray) -> list[Edit]:
     above 0.62). Blobs (rest locations ``loc``, (K, 3)) are picked by where they sit on the
     mesh ``verts`` (V, 3); an edit whose limb holds no blob is left out."""
     lo, hi = verts.min(0), verts.max(0)
+    if hi[1] - lo[1] > hi[2] - lo[2]:
+        raise ValueError("humanoid edits need a character standing along Z (Blender's up); this mesh is taller "
+                         "along Y (a glTF read without Blender's Y-up conversion?): import it into Blender first")
     h, cx = hi[2] - lo[2], float(np.median(verts[:, 0]))
     half_width = float(np.abs(verts[:, 0] - cx).max())
     z = (loc[:, 2] - lo[2]) / h  # height fraction
@@ -76,14 +79,14 @@ def humanoid_edits(loc: np.ndarray, verts: np.ndarray) -> list[Edit]:
         shoulder = loc[arm[z[arm].argmax()]]
         tip = int(arm[z[arm].argmin()])
         edits.append(toward(Edit(KEYFRAMES[1], "left arm raised 120°", arm.tolist(), shoulder, y_axis,
-                                 np.radians(120)), tip, z_axis))
+                                 np.radians(120)), tip, z_axis + x_axis))  # up and out, not across the body
     shin = np.flatnonzero((side < -0.05) & (side > -0.45) & (z < 0.14))
     if len(shin):
         knee = np.array([loc[shin, 0].mean(), loc[shin, 1].mean(), lo[2] + 0.14 * h])
         tip = int(shin[z[shin].argmin()])
         edits.append(toward(Edit(KEYFRAMES[2], "right knee bent 70°", shin.tolist(), knee, x_axis, np.radians(70)),
                             tip, y_axis))  # the foot goes back
-    head = np.setdiff1d(np.flatnonzero(z > 0.62), arm)
+    head = np.setdiff1d(np.flatnonzero((z > 0.62) & (np.abs(side) < 0.45)), arm)
     if len(head):
         neck = np.array([cx, loc[head, 1].mean(), lo[2] + 0.62 * h])
         edits.append(Edit(KEYFRAMES[3], "head turned 45°", head.tolist(), neck, z_axis, np.radians(45)))
@@ -115,18 +118,17 @@ def edit_blobs(root, api, humanoid: bool = False, verts: np.ndarray | None = Non
     loc = np.array([b.canor.rest_location[:] for b in blobs])
     if humanoid:
         edits = humanoid_edits(loc, verts)
+        steps = 4  # keys along the arc each way: location alone would cut the chord
         for edit in edits:
-            turn = Matrix(edit.rotation().tolist()).to_quaternion()
-            for k in edit.blobs:
-                blobs[k].location = tuple(edit.moved(loc[k]))
-                blobs[k].rotation_quaternion = turn @ Quaternion(blobs[k].canor.rest_rotation)
-                blobs[k].keyframe_insert("location", frame=edit.frame)
-                blobs[k].keyframe_insert("rotation_quaternion", frame=edit.frame)
-            for k in edit.blobs:  # back at rest on the next edit's keyframe: one edit at a time
-                if edit.frame + 8 < KEYFRAMES[-1] + 8:
-                    blobs[k].location, blobs[k].rotation_quaternion = tuple(loc[k]), blobs[k].canor.rest_rotation
-                    blobs[k].keyframe_insert("location", frame=edit.frame + 8)
-                    blobs[k].keyframe_insert("rotation_quaternion", frame=edit.frame + 8)
+            for i in range(-steps, steps + 1):  # rest 8 frames before, the full turn at edit.frame, rest after
+                part = Edit(edit.frame, edit.what, edit.blobs, edit.pivot, edit.axis,
+                            edit.angle * (1 - abs(i) / steps))
+                turn = Matrix(part.rotation().tolist()).to_quaternion()
+                for k in edit.blobs:
+                    blobs[k].location = tuple(part.moved(loc[k]))
+                    blobs[k].rotation_quaternion = turn @ Quaternion(blobs[k].canor.rest_rotation)
+                    blobs[k].keyframe_insert("location", frame=edit.frame + 2 * i)
+                    blobs[k].keyframe_insert("rotation_quaternion", frame=edit.frame + 2 * i)
         print("[demo] edits: " + "; ".join(f"{e.what} (blobs {', '.join(map(str, e.blobs))})" for e in edits))
         return
     height = float(np.ptp(loc[:, 2])) or 1.0
@@ -245,7 +247,10 @@ def main(argv=None) -> int:
         print(f"[demo] rigged '{name}' ({len(mesh.vertices):,} vertices) with model {model}: "
               f"{len(api.blobs_of(root))} blobs")
         humanoid = args.edits == "humanoid" or (args.edits == "auto" and model == "characters")
-        edit_blobs(root, api, humanoid, np.asarray(mesh.vertices))
+        try:
+            edit_blobs(root, api, humanoid, np.asarray(mesh.vertices))
+        except ValueError as exc:
+            raise SystemExit(f"error: {exc}") from None
         api.export_poses(scene, root, out / "poses.json")
         cache = api.bake(scene, root)
     except api.RigError as exc:

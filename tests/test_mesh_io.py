@@ -79,6 +79,9 @@ def test_splits_hold_out_identities_and_longest_clips():
     assert [x.name for x in s["val"]] == ["A/run"] and [x.name for x in s["train"]] == ["A/idle", "A/walk", "A/jump"]
     with pytest.raises(ValueError, match="test identities"):
         split_mesh_sequences(seqs, [], seen_test=False)
+    for bad in ({"test_clips": 0}, {"test_clips": -1}, {"test_clips": 1.5}, {"seen_test": "no"}):
+        with pytest.raises(ValueError, match="test_clips|test_seen_clips"):
+            split_mesh_sequences(seqs, ["B"], **bad)
     only_b = [x for x in seqs if x.identity == "B"]  # what evaluation reads: the held-out files only
     assert [x.name for x in split_mesh_sequences(only_b, ["B"], 1, False, need_train=False)["test"]] == ["B/walk"]
     with pytest.raises(ValueError, match="no sequences left to train"):

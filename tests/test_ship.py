@@ -98,10 +98,13 @@ def test_humanoid_edits_raise_the_arm_bend_the_knee_and_turn_the_head():
     assert arm.blobs == [1, 2] and knee.blobs == [4] and head.blobs == [6]
     raised = arm.moved(loc[arm.blobs])
     assert raised[1, 2] > loc[1, 2] + 0.1 and np.allclose(raised[0], loc[1])  # hand above the shoulder
+    assert raised[1, 0] > loc[1, 0] + 0.1  # and out to the side, not across the body
     assert knee.moved(loc[4])[1] > 0.03  # the foot goes back (the character faces -Y)
     turned = head.rotation() @ np.array([0, -1.0, 0])
     assert np.allclose(head.moved(loc[6])[:2], loc[6, :2], atol=0.02)
     assert abs(turned[0]) > 0.6  # the face turns sideways
+    with pytest.raises(ValueError, match="along Y"):
+        demo.humanoid_edits(loc[:, [0, 2, 1]], body[:, [0, 2, 1]])  # a glTF's Y-up, unconverted
     no_arms = demo.humanoid_edits(loc[[0, 4, 5, 6]], body)
     assert [e.what.split()[1] for e in no_arms] == ["knee", "turned"]
 
@@ -142,8 +145,36 @@ def test_blob_sanity_measures_drift_from_the_parts_and_agreement_across_identiti
     assert glued["part_agreement"]["parts"] == ["head", "tail", "front_left_shin", "hind_right_shin"]
     assert glued["part_agreement"]["mean"] == 1.0
     held = glued["parts_held"]
-    assert held["identities"] == 1 and held["per_identity"]["q"] == sorted(names[i] for i in anchors)
+    assert held["identities"] == 1 and held["per_identity"]["q"] == [names[i] for i in sorted(anchors)]
     assert held["share"]["head"] == 1.0 and held["share"]["body"] == 0.0
     still = blob_sanity(_GluedRigger(frames, anchors, local, False), seq)
     assert still["anchor_drift"]["worst_blob"] > 0.02  # left behind while the legs swing
     assert "part_agreement" not in still
+
+
+def test_blob_sanity_on_skinned_identities_counts_each_bone_where_the_skin_has_it():
+    import trimesh
+
+    from training.evaluate import EvalFrame, EvalSequence, SkinParts
+    from training.ship import blob_sanity
+
+    def frame(names, label_of):
+        box = trimesh.creation.box((2.0, 1.0, 1.0))
+        return EvalFrame(box, lambda p: np.zeros(len(p), bool),
+                         skin=SkinParts(names, np.array([label_of(v) for v in box.vertices])))
+    a = frame(["arm", "leg"], lambda v: 0 if v[0] < 0 else 1)
+    b = frame(["arm", "leg", "tail"], lambda v: 0 if v[0] < 0 else (2 if v[2] > 0 else 1))
+    centres = {id(a.mesh): np.array([[-0.9, 0, 0], [0.9, 0, -0.4]]), id(b.mesh): np.array([[-0.9, 0, 0], [-0.8, 0, 0]])}
+
+    class Fixed:
+        def rig(self, mesh):
+            return SimpleNamespace(opacity=lambda: np.full(2, 0.5),
+                                   rest_pose=lambda: SimpleNamespace(location=centres[id(mesh)]))
+
+    out = blob_sanity(Fixed(), [EvalSequence("A/walk", [a]), EvalSequence("B/walk", [b])])
+    held = out["parts_held"]
+    assert held["per_identity"] == {"A": ["arm", "leg"], "B": ["arm"]}
+    assert held["share"] == {"arm": 1.0, "leg": 0.5, "tail": 0.0}  # tail: over B only, the one skin that has it
+    agree = out["part_agreement"]
+    assert agree["of"] == "test sources" and agree["identities"] == 2
+    assert agree["parts"][0] == "arm" and agree["per_blob"] == [1.0, 0.5]

@@ -22,7 +22,7 @@ from .mesh_io import BLENDER_SUFFIXES, SequenceError, read_animated_file
 
 def census(path: Path, parts: list[str]) -> dict:
     """Vertices, clips and the vertex count of each part of one animated file."""
-    clips = read_animated_file(path, frame_step=10**6, max_frames=1)  # the rest frame of each clip
+    clips = read_animated_file(path, frame_step=10**6, max_frames=1)  # each clip's first frame only
     seq = clips[0]
     if seq.labels is None:
         raise SequenceError(f"{path}: no skin to read parts from")
@@ -30,7 +30,7 @@ def census(path: Path, parts: list[str]) -> dict:
     by_name = dict(zip(seq.label_names, counts.tolist(), strict=True))
     per_part = {p: by_name.get(p, 0) for p in parts}
     return {"file": path.name, "vertices": seq.vertices.shape[1], "clips": len(clips), "parts": per_part,
-            "whole": all(n > 0 for n in per_part.values())}
+            "whole": all(n > 0 for n in per_part.values()), "bones": list(seq.label_names)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,16 +42,23 @@ def main(argv: list[str] | None = None) -> int:
     if not files:
         print(f"error: {args.folder}: no animated files", file=sys.stderr)
         return 2
-    print("| file | vertices | clips | fewest vertices on a part (which) | whole body |\n|---|---|---|---|---|")
+    print("| file | vertices | clips | " + " | ".join(args.parts) + " | whole body |\n"
+          + "|---" * (len(args.parts) + 4) + "|")
+    seen: set[str] = set()
     for path in files:
         try:
             row = census(path, args.parts)
         except SequenceError as exc:
-            print(f"| {path.name} | - | - | unreadable: {exc} | no |")
+            print(f"| {path.name} | - | - | " + " | ".join("-" for _ in args.parts) + f" | unreadable: {exc} |")
             continue
-        part, least = min(row["parts"].items(), key=lambda kv: kv[1])
-        print(f"| {row['file']} | {row['vertices']:,} | {row['clips']} | {least} ({part}) | "
-              f"{'yes' if row['whole'] else 'no'} |", flush=True)
+        seen.update(row["bones"])
+        print(f"| {row['file']} | {row['vertices']:,} | {row['clips']} | "
+              + " | ".join(str(n) for n in row["parts"].values()) + f" | {'yes' if row['whole'] else 'no'} |",
+              flush=True)
+    missing = [p for p in args.parts if p not in seen]
+    if missing:
+        print(f"warning: no file has a bone named {', '.join(missing)} (bones seen: {', '.join(sorted(seen))})",
+              file=sys.stderr)
     return 0
 
 

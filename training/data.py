@@ -290,6 +290,10 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
     missing = sorted(set(test_identities) - set(by_identity))
     if missing:
         raise ValueError(f"test identities {missing} are not in the data ({sorted(by_identity)})")
+    if test_clips is not None and (not isinstance(test_clips, int) or isinstance(test_clips, bool) or test_clips < 1):
+        raise ValueError(f"test_clips must be a whole number of clips, at least 1, or None (all); got {test_clips!r}")
+    if not isinstance(seen_test, bool):
+        raise ValueError(f"test_seen_clips must be true or false; got {seen_test!r}")
     if not seen_test and not test_identities:
         raise ValueError("seen_test off needs test identities, or the test split is empty")
     splits: dict[str, list] = {"train": [], "val": [], "test": []}

@@ -83,6 +83,19 @@ class EvalFrame:
         nearest = np.linalg.norm(verts[None] - np.asarray(points)[:, None], axis=-1).argmin(1)
         return self.skin.labels[weighted[nearest]]
 
+    def parts_held(self, points: np.ndarray) -> list[str]:
+        """The parts that hold one of ``points`` (blob centres), in ``part_names`` order."""
+        held = set(self.part_of(points).tolist())
+        return [name for i, name in enumerate(self.part_names) if i in held]
+
+
+def part_shares(held: list[list[str]], names: list[list[str]]) -> dict[str, float]:
+    """For each part name, the share of items (identities, sequences) whose parts hold a blob
+    there, over the items that have that part (skins of one category may differ by a bone).
+    ``held``: per item the parts holding a blob; ``names``: per item all its parts."""
+    order = list(dict.fromkeys(n for item in names for n in item))
+    return {n: float(np.mean([n in h for h, have in zip(held, names, strict=True) if n in have])) for n in order}
+
 
 @dataclass
 class EvalSequence:

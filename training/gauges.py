@@ -30,7 +30,7 @@ from canor_core import Rigger
 from canor_core.deform import blob_skinning
 from canor_core.inference import Normalization
 
-from .evaluate import EvalSequence, procedural_frame
+from .evaluate import EvalSequence, part_shares, procedural_frame
 from .geometry import winding_inside
 from .metrics import volumetric_iou
 from .procedural import CATEGORIES
@@ -84,8 +84,8 @@ def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_poin
     blob_info = {"radius_min": float(radii.min()), "radius_median": float(np.median(radii)),
                  "radius_max": float(radii.max())}
     if source.part_names is not None:  # which parts hold a blob at rest (a blob centre nearest to it)
-        held = set(source.part_of(rig.rest_pose().location).tolist())
-        blob_info["parts_held"] = [name for i, name in enumerate(source.part_names) if i in held]
+        blob_info["parts_held"] = source.parts_held(rig.rest_pose().location)
+        blob_info["part_names"] = list(source.part_names)
     targets = sorted(set(np.linspace(1, len(seq.frames) - 1, n_targets).round().astype(int).tolist()))
     rows = []
     rest_verts = norm.to_normalized(src_v)
@@ -116,10 +116,9 @@ def gauges(rigger: Rigger, sequences: list[EvalSequence], n_targets: int = 4, lo
                                                if isinstance(v, float)))
     keys = ("rest", "repose", "unchanged", "skinning", "radius_min", "radius_median", "radius_max")
     out = {"sequences": rows, "mean": {k: float(np.mean([r[k] for r in rows.values()])) for k in keys}}
-    held = [r["parts_held"] for r in rows.values() if "parts_held" in r]
-    if held:  # the share of identities on which each part holds a blob (blob sanity)
-        names = sequences[0].frames[0].part_names
-        out["parts_held"] = {name: float(np.mean([name in h for h in held])) for name in names}
+    with_parts = [r for r in rows.values() if "parts_held" in r]
+    if with_parts:  # the share of sequences on which each part holds a blob (blob sanity)
+        out["parts_held"] = part_shares([r["parts_held"] for r in with_parts], [r["part_names"] for r in with_parts])
     return out
 
 

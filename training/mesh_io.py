@@ -179,18 +179,26 @@ def read_animated_file(path: str | Path, frame_step: int = 1, max_frames: int | 
         return np.concatenate(out)
 
     def skin_labels() -> tuple[np.ndarray | None, tuple[str, ...]]:
-        """Each vertex's heaviest deforming vertex group (the glTF and FBX importers name them
-        after the bones), over the meshes' shared list of names."""
+        """Each vertex's heaviest deforming bone (the glTF and FBX importers name vertex groups
+        after the bones), as indices into the names that own a vertex. None when a modifier
+        changes a mesh's vertices (labels would not line up) or no bone weighs any vertex."""
+        depsgraph = bpy.context.evaluated_depsgraph_get()
         names: dict[str, int] = {}
         out = []
         for o in meshes:
-            bones = {b.name for m in o.modifiers if m.type == "ARMATURE" and m.object for b in m.object.data.bones}
-            groups = [names.setdefault(g.name, len(names)) if g.name in bones else -1 for g in o.vertex_groups]
+            ev = o.evaluated_get(depsgraph)
+            n_evaluated = len(ev.to_mesh().vertices)
+            ev.to_mesh_clear()
+            if n_evaluated != len(o.data.vertices):
+                return None, ()
+            bones = {b.name for m in o.modifiers if m.type == "ARMATURE" and m.object
+                     for b in m.object.data.bones if b.use_deform}
+            groups = [g.name if g.name in bones else None for g in o.vertex_groups]
             labels = np.full(len(o.data.vertices), -1, np.int64)
             for v in o.data.vertices:
-                weighted = [(g.weight, groups[g.group]) for g in v.groups if groups[g.group] >= 0 and g.weight > 0]
+                weighted = [(g.weight, groups[g.group]) for g in v.groups if groups[g.group] and g.weight > 0]
                 if weighted:
-                    labels[v.index] = max(weighted)[1]
+                    labels[v.index] = names.setdefault(max(weighted)[1], len(names))
             out.append(labels)
         if not names:
             return None, ()
@@ -227,8 +235,6 @@ def read_animated_file(path: str | Path, frame_step: int = 1, max_frames: int | 
             verts.append(world_vertices())
         if faces is None:
             faces = triangles()
-            if labels is not None and len(labels) != verts[0].shape[0]:  # a modifier changed the vertices
-                labels, label_names = None, ()
         if len({v.shape for v in verts}) != 1:
             raise SequenceError(f"{path}: clip {action.name} changes vertex count between frames")
         sequences.append(MeshSequence(f"{path.stem}/{action.name}", path.stem, np.stack(verts), faces,

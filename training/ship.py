@@ -36,7 +36,15 @@ from canor_core import Rigger
 from canor_core.errors import CanorError
 from canor_core.inference import MODELS_DIR, Normalization
 
-from .evaluate import EvalFrame, EvalSequence, evaluate, markdown_table, procedural_identity_frames, run_test_sequences
+from .evaluate import (
+    EvalFrame,
+    EvalSequence,
+    evaluate,
+    markdown_table,
+    part_shares,
+    procedural_identity_frames,
+    run_test_sequences,
+)
 from .geometry import nearest_parts
 from .train import TRAIN_PRESETS, TrainConfig, build_config, parse_overrides, train
 
@@ -98,27 +106,25 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
                                "worst_blob": float(per_blob.max()), "frames": int(d.shape[0]),
                                "anchor": "part" if sequences[0].frames[0].parts is not None else "vertex"}
     # Ground-truth parts (procedural parts, or the skin's dominant bones): which parts hold a
-    # blob at rest on each test identity (its first test source), and does a blob keep its part
-    # across identities.
+    # blob at rest on each identity with a test clip (its first test source), and does a blob
+    # keep its part across identities.
     first_of: dict[str, EvalFrame] = {}
     for seq in sequences:
         first_of.setdefault(seq.name.rsplit("/", 1)[0], seq.frames[0])
     sources = {k: f for k, f in first_of.items() if f.part_names is not None}
     if sources:
-        held = {k: sorted({f.part_names[i] for i in f.part_of(rigger.rig(f.mesh).rest_pose().location)})
-                for k, f in sources.items()}
-        names = sorted({n for f in sources.values() for n in f.part_names})
-        out["parts_held"] = {"identities": len(held), "share": {n: float(np.mean([n in h for h in held.values()]))
-                                                                for n in names},
-                             "per_identity": held}
-    identities = identities or (list(sources.values()) if len(sources) > 1 else None)
-    if identities:
-        names = sorted({n for f in identities for n in f.part_names})  # skins may list different bones
+        held = {k: f.parts_held(rigger.rig(f.mesh).rest_pose().location) for k, f in sources.items()}
+        out["parts_held"] = {"identities": len(held), "per_identity": held,
+                             "share": part_shares(list(held.values()), [f.part_names for f in sources.values()])}
+    frames, of = ((identities, "all identities") if identities else
+                  (list(sources.values()), "test sources") if len(sources) > 1 else (None, None))
+    if frames:
+        names = list(dict.fromkeys(n for f in frames for n in f.part_names))  # by name: skins may differ by a bone
         anchors = np.stack([[names.index(f.part_names[i]) for i in f.part_of(rigger.rig(f.mesh).rest_pose().location)]
-                            for f in identities])  # (identities, K)
+                            for f in frames])  # (identities, K)
         modes = [np.bincount(col, minlength=len(names)).argmax() for col in anchors.T]
         share = (anchors == np.array(modes)[None]).mean(0)  # (K,)
-        out["part_agreement"] = {"identities": len(identities), "mean": float(share.mean()),
+        out["part_agreement"] = {"identities": len(frames), "of": of, "mean": float(share.mean()),
                                  "min_blob": float(share.min()), "parts": [names[m] for m in modes],
                                  "per_blob": [round(float(x), 3) for x in share]}
     return out
@@ -205,8 +211,11 @@ def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict
                   if drift else "* Anchor drift: not measured (the test frames do not share the source's vertices).")
     agree = sanity.get("part_agreement")
     if agree:
-        drift_line += (f"\n* Part agreement across identities (first frame of each of {agree['identities']} "
-                       f"identities, all splits): a blob sits on its most common part in {100 * agree['mean']:.0f}% "
+        frames_of = (f"first frame of each of {agree['identities']} identities, all splits"
+                     if agree.get("of", "all identities") == "all identities" else
+                     f"first test source of each of {agree['identities']} identities with a test clip")
+        drift_line += (f"\n* Part agreement across identities ({frames_of}; parts by name): a blob sits on its "
+                       f"most common part in {100 * agree['mean']:.0f}% "
                        f"of identities on average (least consistent blob {100 * agree['min_blob']:.0f}%). "
                        "Parts by blob: "
                        + ", ".join(f"{k} {part}" for k, part in enumerate(agree["parts"])) + ".")
@@ -215,7 +224,8 @@ def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict
         truth = ("the skin: each vertex's dominant bone, read to measure only" if cfg.get("data_dir")
                  else "the generator's parts")
         drift_line += (f"\n* Parts holding a blob at rest (a blob centre nearest to the part; ground truth from "
-                       f"{truth}), share of {held['identities']} test identities: "
+                       f"{truth}), share of the {held['identities']} identities with a test clip (the first test "
+                       "source of each; a part counted over the identities that have it): "
                        + ", ".join(f"{n} {100 * v:.0f}%" for n, v in held["share"].items()) + ".")
     total_steps = sum(r["train_config"]["steps"] for r in chain)
     warm = ""
