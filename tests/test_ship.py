@@ -45,6 +45,21 @@ def test_ship_publishes_a_checkpoint_with_a_card_that_matches_its_weights(shippe
                 assert np.isclose(metrics[key], on_card[seq][method][key], atol=1e-4), (seq, method, key)
 
 
+def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys):
+    before = json.loads((shipped / "toy.json").read_text())
+    run = Path(Rigger.load(shipped / "toy.safetensors").metadata["train_config"]["out_dir"])
+    args = ["toy", "--preset", "test", "--models-dir", str(shipped), "--max-targets", "2", "--resolution", "32",
+            f"out_dir={run}", f"cache_dir={run.parent / 'cache'}", "data_workers=1", "--reuse-evaluation"]
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "published evaluation measured these weights on this split; kept" in capsys.readouterr().out
+    assert json.loads((shipped / "toy.json").read_text())["evaluation"] == before["evaluation"]
+    # Other settings are another measurement: evaluated afresh.
+    assert main([a if a != "32" else "24" for a in args]) == 0
+    assert "kept" not in capsys.readouterr().out
+    assert main(args) == 0  # back to the card's settings (evaluated afresh) for later tests
+
+
 def test_demo_reposes_the_sample_into_an_animation(shipped, tmp_path):
     pytest.importorskip("bpy")
     sys.path.insert(0, str(ROOT))

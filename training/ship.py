@@ -276,9 +276,25 @@ Protocol: {json.dumps(result['protocol'])}.
     path.write_text(text)
 
 
+def published_evaluation(models_dir: Path, name: str, weights_sha256: str, sequences: list[EvalSequence],
+                         max_targets: int | None, resolution: int) -> dict | None:
+    """The evaluation on the published card of ``name`` if it measured these very weights on
+    this test split with these settings, else None."""
+    path = models_dir / f"{name}.json"
+    if not path.exists():
+        return None
+    card = json.loads(path.read_text())
+    same = (card.get("weights_sha256") == weights_sha256 and card.get("max_targets") == max_targets
+            and card.get("resolution") == resolution
+            and list(card["evaluation"]["sequences"]) == [s.name for s in sequences])
+    return card["evaluation"] if same else None
+
+
 def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_targets: int | None = 6,
-         resolution: int = 128, log=print) -> dict:
-    """Train (or resume), evaluate, and publish ``name`` into ``models_dir``. -> the card's numbers"""
+         resolution: int = 128, log=print, reuse_evaluation: bool = False) -> dict:
+    """Train (or resume), evaluate, and publish ``name`` into ``models_dir``. -> the card's numbers
+    ``reuse_evaluation``: keep the published card's evaluation when it measured the same
+    weights on the same split (blob sanity is measured again and the card rewritten)."""
     t0 = time.perf_counter()
     summary = train(cfg, log=log)
     if summary["step"] != cfg.steps:
@@ -286,7 +302,12 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     ckpt = Path(cfg.out_dir) / "checkpoint.safetensors"
     rigger = Rigger.load(ckpt)
     sequences = run_test_sequences(cfg.to_dict(), log=log)
-    result = evaluate(rigger, sequences, max_targets=max_targets, resolution=resolution, log=log)
+    result = (published_evaluation(models_dir, name, summary["weights_sha256"], sequences, max_targets, resolution)
+              if reuse_evaluation else None)
+    if result is not None:
+        log(f"[ship] {name}: the published evaluation measured these weights on this split; kept")
+    else:
+        result = evaluate(rigger, sequences, max_targets=max_targets, resolution=resolution, log=log)
     identities = None if cfg.data_dir else procedural_identity_frames(cfg.category, cfg.n_identities)
     sanity = blob_sanity(rigger, sequences, max_targets, identities)
     chain = training_chain(rigger.metadata, summary["history"])
@@ -336,6 +357,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models-dir", default=str(MODELS_DIR))
     parser.add_argument("--max-targets", type=int, default=6, help="target frames per test sequence")
     parser.add_argument("--resolution", type=int, default=128)
+    parser.add_argument("--reuse-evaluation", action="store_true",
+                        help="keep the published evaluation if it measured these weights (rewrites the card)")
     parser.add_argument("overrides", nargs="*", help="key=value TrainConfig overrides")
     args = parser.parse_intermixed_args(argv)
     try:
@@ -345,7 +368,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     command = "python -m training.ship " + shlex.join(argv)
     try:
-        ship(args.name, cfg, command, Path(args.models_dir), args.max_targets, args.resolution)
+        ship(args.name, cfg, command, Path(args.models_dir), args.max_targets, args.resolution,
+             reuse_evaluation=args.reuse_evaluation)
     except CanorError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
