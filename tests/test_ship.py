@@ -54,6 +54,7 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     assert main(args) == 0
     assert "published evaluation measured these weights on this split; kept" in capsys.readouterr().out
     assert json.loads((shipped / "toy.json").read_text())["evaluation"] == before["evaluation"]
+    assert "--reuse-evaluation" not in (shipped / "toy.md").read_text()  # the card names the command that made it
     # Other settings are another measurement: evaluated afresh.
     assert main([a if a != "32" else "24" for a in args]) == 0
     assert "kept" not in capsys.readouterr().out

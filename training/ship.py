@@ -366,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    command = "python -m training.ship " + shlex.join(argv)
+    command = "python -m training.ship " + shlex.join(a for a in argv if a != "--reuse-evaluation")  # as made
     try:
         ship(args.name, cfg, command, Path(args.models_dir), args.max_targets, args.resolution,
              reuse_evaluation=args.reuse_evaluation)
