@@ -58,7 +58,8 @@ def humanoid_edits(loc: np.ndarray, verts: np.ndarray) -> list[Edit]:
     (Z up, facing -Y, as Blender imports glTF; proportions measured on the Quaternius pack:
     legs below a quarter of the height, arms beside the body from 0.15 to 0.6 of it, the head
     above 0.62). Blobs (rest locations ``loc``, (K, 3)) are picked by where they sit on the
-    mesh ``verts`` (V, 3); an edit whose limb holds no blob is left out."""
+    mesh ``verts`` (V, 3), the shoulder is the top of the mesh's arm; an edit whose limb holds
+    no blob is left out."""
     lo, hi = verts.min(0), verts.max(0)
     if hi[1] - lo[1] > hi[2] - lo[2]:
         raise ValueError("humanoid edits need a character standing along Z (Blender's up); this mesh is taller "
@@ -75,8 +76,11 @@ def humanoid_edits(loc: np.ndarray, verts: np.ndarray) -> list[Edit]:
         return max((edit, flipped), key=lambda e: float(e.moved(loc[tip]) @ goal))
 
     arm = np.flatnonzero((side > 0.45) & (z > 0.1) & (z < 0.65))
-    if len(arm):
-        shoulder = loc[arm[z[arm].argmax()]]
+    v_side, v_z = (verts[:, 0] - cx) / half_width, (verts[:, 2] - lo[2]) / h
+    arm_verts = verts[(v_side > 0.45) & (v_z > 0.1) & (v_z < 0.65)]
+    if len(arm) and len(arm_verts):
+        top = arm_verts[arm_verts[:, 2] >= np.quantile(arm_verts[:, 2], 0.95)]  # where the arm leaves the body
+        shoulder = np.array([np.median(top[:, 0]), np.median(top[:, 1]), arm_verts[:, 2].max()])
         tip = int(arm[z[arm].argmin()])
         edits.append(toward(Edit(KEYFRAMES[1], "left arm raised 120°", arm.tolist(), shoulder, y_axis,
                                  np.radians(120)), tip, z_axis + x_axis))  # up and out, not across the body

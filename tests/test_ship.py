@@ -113,7 +113,7 @@ def test_humanoid_edits_raise_the_arm_bend_the_knee_and_turn_the_head():
     arm, knee, head = demo.humanoid_edits(loc, body)
     assert arm.blobs == [1, 2] and knee.blobs == [4] and head.blobs == [6]
     raised = arm.moved(loc[arm.blobs])
-    assert raised[1, 2] > loc[1, 2] + 0.1 and np.allclose(raised[0], loc[1])  # hand above the shoulder
+    assert raised[1, 2] > loc[1, 2] + 0.1  # the hand above where the upper arm was
     assert raised[1, 0] > loc[1, 0] + 0.1  # and out to the side, not across the body
     assert knee.moved(loc[4])[1] > 0.03  # the foot goes back (the character faces -Y)
     turned = head.rotation() @ np.array([0, -1.0, 0])
