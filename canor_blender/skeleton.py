@@ -315,6 +315,7 @@ def export_rigged(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os
                     result = bpy.ops.export_scene.gltf(
                         filepath=tmp, export_format="GLB",
                         use_selection=True, export_skins=True, export_animations=True,
+                        export_animation_mode="ACTIVE_ACTIONS",  # the rig's keys, not every action in the file
                         export_frame_range=True, export_apply=False, export_yup=True)
                 if "FINISHED" not in result or not os.path.getsize(tmp):
                     raise api.RigError(f"Blender's exporter failed for {path}")

@@ -268,6 +268,12 @@ def test_exported_gltf_reimports_with_its_skin_and_animation(tmp_path, checkpoin
     posed = world_vertices(obj)
     with pytest.raises(api.RigError, match=r"\.glb or \.fbx"):
         skeleton.export_rigged(sc, root, tmp_path / "rigged.obj")
+    # An action the user tried on this armature and left in the file is not exported.
+    own = arm.animation_data.action
+    arm.animation_data.action = bpy.data.actions.new("leftover")
+    arm.pose.bones[skeleton.bone_name(0)].keyframe_insert("location", frame=1)
+    arm.animation_data.action.use_fake_user = True
+    arm.animation_data.action = own
     path = skeleton.export_rigged(sc, root, tmp_path / "rigged.glb")
     fbx = skeleton.export_rigged(sc, root, tmp_path / "rigged.fbx")
     assert obj.parent is None and path.stat().st_size > 0  # the export-time parenting is undone
