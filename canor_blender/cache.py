@@ -10,13 +10,13 @@ from __future__ import annotations
 import os
 import re
 import struct
-import tempfile
 import time
 from collections.abc import Callable
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+
+from canor_core.files import atomic_path
 
 PC2_HEADER = struct.Struct("<12siiffi")
 PC2_MAGIC = b"POINTCACHE2\0"
@@ -49,35 +49,6 @@ def read_pc2(path: str | os.PathLike) -> tuple[np.ndarray, float, float]:
         raise ValueError(f"{path}: size does not match its header ({n_frames} frames of {n_verts} vertices)")
     frames = np.frombuffer(data, "<f4", offset=PC2_HEADER.size).reshape(n_frames, n_verts, 3)
     return frames.astype(np.float32), start, sampling
-
-
-def _current_umask() -> int:
-    mask = os.umask(0o022)  # the only portable way to read it is to set it, then put it back
-    os.umask(mask)
-    return mask
-
-
-@contextmanager
-def atomic_path(path: str | os.PathLike):
-    """Yield a temporary path beside ``path``; on success it replaces ``path`` in one rename,
-    on any error (or cancel) it is deleted and ``path`` is left as it was. The finished file
-    gets the permissions of any file the user creates (0666 less the umask: 0644 by default),
-    not the private 0600 of a temporary file, so a render farm or a colleague can read it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".partial{path.suffix}", dir=path.parent)
-    os.close(fd)
-    try:
-        yield tmp
-        if os.path.exists(tmp):
-            try:
-                os.chmod(tmp, 0o666 & ~_current_umask())
-            except OSError:  # a file system without Unix modes (SMB, some NFS): keep what it gave
-                pass
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def safe_name(name: str) -> str:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -21,27 +20,13 @@ from safetensors.torch import save as save_safetensors
 
 from .config import CanorConfig
 from .errors import CheckpointError, ConfigError
+from .files import atomic_write_bytes
 from .model import CanorModel
 
 FORMAT_NAME = "canor-checkpoint"
 FORMAT_VERSION = 1
 METADATA_KEY = "canor"
 MAX_HEADER_BYTES = 100 * 1024 * 1024  # safetensors' own limit; larger is not a checkpoint
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write a file so that readers see the old content or the new one, never half of it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_checkpoint(path: str | os.PathLike, model: CanorModel,

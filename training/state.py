@@ -16,8 +16,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
-from canor_core.checkpoint import atomic_write_bytes
 from canor_core.errors import CheckpointError
+from canor_core.files import atomic_write_bytes
 
 KEY = "canor_train_state"
 
