@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -72,8 +72,7 @@ def humanoid_edits(loc: np.ndarray, verts: np.ndarray) -> list[Edit]:
     edits = []
 
     def toward(edit: Edit, tip: int, goal: np.ndarray) -> Edit:  # the sign that moves the tip toward goal
-        flipped = Edit(edit.frame, edit.what, edit.blobs, edit.pivot, edit.axis, -edit.angle)
-        return max((edit, flipped), key=lambda e: float(e.moved(loc[tip]) @ goal))
+        return max((edit, replace(edit, angle=-edit.angle)), key=lambda e: float(e.moved(loc[tip]) @ goal))
 
     arm = np.flatnonzero((side > 0.45) & (z > 0.1) & (z < 0.65))
     v_side, v_z = (verts[:, 0] - cx) / half_width, (verts[:, 2] - lo[2]) / h
@@ -125,8 +124,7 @@ def edit_blobs(root, api, humanoid: bool = False, verts: np.ndarray | None = Non
         steps = 4  # keys along the arc each way: location alone would cut the chord
         for edit in edits:
             for i in range(-steps, steps + 1):  # rest 8 frames before, the full turn at edit.frame, rest after
-                part = Edit(edit.frame, edit.what, edit.blobs, edit.pivot, edit.axis,
-                            edit.angle * (1 - abs(i) / steps))
+                part = replace(edit, angle=edit.angle * (1 - abs(i) / steps))
                 turn = Matrix(part.rotation().tolist()).to_quaternion()
                 for k in edit.blobs:
                     blobs[k].location = tuple(part.moved(loc[k]))

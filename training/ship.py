@@ -73,6 +73,13 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
       where it sits on its most common part.
     """
     opacity, drift = [], []
+    rest_locations: dict[int, np.ndarray] = {}  # by id of the frame's mesh: each source rigged once
+
+    def rest_of(frame: EvalFrame) -> np.ndarray:
+        if id(frame.mesh) not in rest_locations:
+            rest_locations[id(frame.mesh)] = rigger.rig(frame.mesh).rest_pose().location
+        return rest_locations[id(frame.mesh)]
+
     for seq in sequences:
         source = seq.frames[0]
         norm = Normalization.of_points(np.asarray(source.mesh.vertices))
@@ -83,7 +90,7 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
                    if by_parts or np.array_equal(seq.frames[t].mesh.faces, source.mesh.faces)]
         if max_targets and len(targets) > max_targets:
             targets = [targets[i] for i in np.linspace(0, len(targets) - 1, max_targets).round().astype(int)]
-        x0 = rig.rest_pose().location  # (K, 3) object space
+        x0 = rest_locations[id(source.mesh)] = rig.rest_pose().location  # (K, 3) object space
         if by_parts:
             anchor = nearest_parts(x0, source.parts.segments)
             local = _apply(np.linalg.inv(source.parts.frames[anchor]), x0)  # blob centers in their parts' frames
@@ -113,14 +120,14 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
         first_of.setdefault(seq.name.rsplit("/", 1)[0], seq.frames[0])
     sources = {k: f for k, f in first_of.items() if f.part_names is not None}
     if sources:
-        held = {k: f.parts_held(rigger.rig(f.mesh).rest_pose().location) for k, f in sources.items()}
+        held = {k: f.parts_held(rest_of(f)) for k, f in sources.items()}
         out["parts_held"] = {"identities": len(held), "per_identity": held,
                              "share": part_shares(list(held.values()), [f.part_names for f in sources.values()])}
     frames, of = ((identities, "all identities") if identities else
                   (list(sources.values()), "test sources") if len(sources) > 1 else (None, None))
     if frames:
         names = list(dict.fromkeys(n for f in frames for n in f.part_names))  # by name: skins may differ by a bone
-        anchors = np.stack([[names.index(f.part_names[i]) for i in f.part_of(rigger.rig(f.mesh).rest_pose().location)]
+        anchors = np.stack([[names.index(f.part_names[i]) for i in f.part_of(rest_of(f))]
                             for f in frames])  # (identities, K)
         modes = [np.bincount(col, minlength=len(names)).argmax() for col in anchors.T]
         share = (anchors == np.array(modes)[None]).mean(0)  # (K,)
