@@ -10,6 +10,11 @@ the baseline), keep-my-mesh (skinning + surface tracking, PC2) and neural remesh
 rig converted into a Blender armature (``canor_blender.skeleton``) plays the same frames through
 Blender's own Armature modifier (depsgraph evaluation of the deformed mesh per frame; the
 conversion itself is not timed). Compare the ratios within one run.
+
+A bake's one-time setup (loading the rig, the tracker's weights and edge structure, the
+decoded rest surface) is reported apart from the per-frame cost: "s / frame" is the median
+time between two frames of a bake (``api.bake_steps``), "setup" the rest of the first frame
+plus writing the cache after the last.
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", help="bundled model name or checkpoint (default: a fitted tiny model)")
     parser.add_argument("--fit-steps", type=int, default=150)
-    parser.add_argument("--frames", type=int, default=5)
+    parser.add_argument("--frames", type=int, default=12)
     parser.add_argument("--grid", type=int, default=112, help="toy meshing resolution (112: about 10k vertices)")
     parser.add_argument("--resolution", type=int, default=128, help="neural remesh resolution")
     args = parser.parse_args(argv)
@@ -68,36 +73,49 @@ def main(argv=None) -> int:
     print(f"mesh: {len(mesh.vertices):,} vertices, {len(mesh.faces):,} faces; model {checkpoint} "
           f"({sum(p.numel() for p in rigger.model.parameters()):,} parameters); {torch.get_num_threads()} threads")
 
-    def per_frame(fn) -> float:
-        fn()  # warm-up (model load, first-call allocations)
-        t0 = time.perf_counter()
-        fn()
-        return (time.perf_counter() - t0) / args.frames
+    def per_frame(fn) -> tuple[float, float]:
+        """-> (median seconds between frames, setup: the first frame's excess over it)."""
+        for _ in fn():  # warm-up (model load, first-call allocations)
+            pass
+        stamps = [time.perf_counter()]
+        for _ in fn():
+            stamps.append(time.perf_counter())
+        stamps.append(time.perf_counter())  # after the last frame: writing the cache
+        steps = np.diff(stamps)
+        frames, finish = steps[:-1], steps[-1]
+        median = float(np.median(frames[1:])) if len(frames) > 1 else float(frames[0])
+        return median, float(frames[0] - median + finish)
 
-    skin = rigger.tracker(rig, mesh.vertices, mesh.faces, iterations=0)
-    poses = [p for _, p in api.frame_poses(scene, root, range(1, args.frames + 1))]
-    rows = [("blob skinning only (baseline)", per_frame(lambda: [skin(p) for p in poses]))]
-    rows.append(("keep my mesh (tracked, PC2)", per_frame(lambda: api.bake(scene, root, 1, args.frames, "KEEP",
-                                                                           progress=lambda _: None))))
-    rows.append((f"neural remesh {args.resolution}³ (Alembic)",
-                 per_frame(lambda: api.bake(scene, root, 1, args.frames, "REMESH", args.resolution,
-                                            progress=lambda _: None))))
+    def bake(mode: str):
+        return lambda: api.bake_steps(scene, root, 1, args.frames, mode, args.resolution)
+
+    def skinning():
+        skin = rigger.tracker(rig, mesh.vertices, mesh.faces, iterations=0)
+        for f in range(1, args.frames + 1):
+            scene.frame_set(f)
+            skin(api.read_pose(root, api.blobs_of(root), update=False))
+            yield f
+
+    rows = [("blob skinning only (baseline)", per_frame(skinning))]
+    rows.append(("keep my mesh (tracked, PC2)", per_frame(bake("KEEP"))))
+    rows.append((f"neural remesh {args.resolution}³ (Alembic)", per_frame(bake("REMESH"))))
     from canor_blender import skeleton
 
     skeleton.convert_to_armature(scene, root, 1, args.frames, n_poses=8, n_held_out=2, progress=lambda _: None)
 
-    def play_armature() -> None:
+    def play_armature():
         for f in range(1, args.frames + 1):
             scene.frame_set(f)
             evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
             co = np.empty(len(evaluated.data.vertices) * 3, np.float32)
             evaluated.data.vertices.foreach_get("co", co)
+            yield f
 
     rows.append(("Blender Armature modifier (converted rig; reference)", per_frame(play_armature)))
-    base = rows[0][1]
-    print("| mode | s / frame | × baseline |\n|---|---|---|")
-    for name, sec in rows:
-        print(f"| {name} | {sec:.3f} | {sec / base:.1f} |")
+    base = rows[0][1][0]
+    print("| mode | s / frame | × baseline | setup (s) |\n|---|---|---|---|")
+    for name, (sec, setup) in rows:
+        print(f"| {name} | {sec:.3f} | {sec / base:.1f} | {setup:.2f} |")
     frames = api.cache.read_pc2(next(tmp.glob("*.pc2")))[0]
     print(f"PC2: {frames.shape[0]} frames x {frames.shape[1]:,} vertices; max move "
           f"{np.abs(frames[-1] - frames[0]).max():.3f} (object units)")

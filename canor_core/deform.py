@@ -132,7 +132,8 @@ class SurfaceTracker:
 
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray | None, rest: Blobs, c: float = 1.0,
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
-                 spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6):
+                 spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
+                 rest_tolerance: float | None = 0.04):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
         # Vertices at one position (split normals, UV seams, loose pieces that touch: what glTF
@@ -151,6 +152,7 @@ class SurfaceTracker:
         self.averaging = _edge_averaging(len(self.points), None if self.faces is None else self.faces.numpy())
         self.iterations, self.max_step, self.chunk = iterations, max_step, chunk
         self.smoothing, self.spread, self.motion_scale = smoothing, spread, motion_scale
+        self.rest_tolerance = rest_tolerance
         W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) welded points the decoder is asked at; None: all
@@ -254,6 +256,12 @@ class SurfaceTracker:
                 A = _blob_motions(self.rest, posed.detach().to("cpu"))[0][0]
                 A_blend = torch.einsum("sk,kij->sij", w, A.to(w))  # (S, 3, 3)
                 pull = pull - torch.einsum("sij,sj->si", A_blend, self.rest_pull)
+                if self.rest_tolerance:
+                    # The decoder's confidence: where it missed the rest surface, it does not
+                    # know this part, and its pull there in a pose is trusted less, down to
+                    # nothing where it missed by ``rest_tolerance`` (the pull's reach, 2 steps).
+                    err = self.rest_pull.norm(dim=-1, keepdim=True)  # (S, 1)
+                    pull = pull * (1.0 - err / self.rest_tolerance).clamp(min=0.0)
             correction = torch.from_numpy(np.ascontiguousarray(self._spread(pull), np.float32))
             if self.rest_pull is not None and self.motion_scale:
                 # Only where the blobs moved the mesh: elsewhere the pose did not change the

@@ -52,6 +52,33 @@ def test_tracking_pulls_skinned_vertices_onto_the_level_set():
     assert np.linalg.norm(short(one_blob(), field), axis=1).max() < 0.25 + 0.02 + 1e-5
 
 
+def test_tracking_trusts_the_decoder_only_where_it_reproduced_the_rest_surface():
+    """The decoder's rest error is its confidence: on the half of a sphere where the decoded
+    rest surface missed the mesh by the pull's reach, a pose's pull is not applied (the mesh
+    stays skinned); where it hit the mesh the change of the surface is tracked as before."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.25)
+    rest, moved = one_blob(s=0.5), one_blob(x=(0.0, 0.0, 0.2), s=0.5)  # every vertex moves 0.2
+    shift = torch.tensor([0.0, 0.0, 0.2])
+
+    def rest_field(p):  # the mesh's own sphere for x < 0; 0.1 too large for x > 0
+        return 20.0 * (torch.where(p[:, 0] > 0, 0.35, 0.25) - p.norm(dim=-1))
+
+    def posed_field(p):  # the pose swells the sphere to 0.28 (everywhere, carried by the blob)
+        return 20.0 * (0.28 - (p - shift).norm(dim=-1))
+
+    def radii(rest_tolerance):
+        track = SurfaceTracker(sphere.vertices, sphere.faces, rest, iterations=2, smoothing=0,
+                               rest_tolerance=rest_tolerance)
+        track.set_rest_field(rest_field)
+        return np.linalg.norm(track(moved, posed_field) - shift.numpy(), axis=1)
+
+    sure, unsure = sphere.vertices[:, 0] < -0.1, sphere.vertices[:, 0] > 0.1
+    gated, ungated = radii(0.04), radii(None)
+    assert np.allclose(gated[sure], 0.28, atol=2e-3) and np.allclose(ungated[sure], 0.28, atol=2e-3)
+    assert np.allclose(gated[unsure], 0.25, atol=1e-4)  # skinned: the decoder did not know this half
+    assert (ungated[unsure] < 0.245).all()  # ungated, its rest error pulled them in, against the swelling
+
+
 @pytest.fixture(scope="module")
 def rigger(fitted, tmp_path_factory):
     model, _ = fitted
@@ -117,7 +144,10 @@ def test_tracking_keeps_a_gltf_characters_split_vertices_together_and_folds_noth
     assert len(verts) > 2 * (group.max() + 1)  # mostly split vertices
     rigger = Rigger.load("animals")
     rig = rigger.rig((verts, faces), seed=0)
-    track, skin = rigger.tracker(rig, verts, faces), rigger.tracker(rig, verts, faces, iterations=0)
+    # Ungated (the animal model barely knows a witch, so its confidence would keep the mesh
+    # skinned): the correction is as large as the decoder makes it, a test of the welding.
+    track = rigger.tracker(rig, verts, faces, rest_tolerance=None)
+    skin = rigger.tracker(rig, verts, faces, iterations=0)
     height = np.ptp(verts, 0).max()
     top = np.argsort(rig.rest_pose().location[:, 2])[-3:]
 

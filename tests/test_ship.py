@@ -53,6 +53,7 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     capsys.readouterr()
     assert main(args) == 0
     assert "published evaluation measured these weights on this split; kept" in capsys.readouterr().out
+    # ... with the bake measured again: the tracker is the same here, so are its numbers.
     assert json.loads((shipped / "toy.json").read_text())["evaluation"] == before["evaluation"]
     assert "--reuse-evaluation" not in (shipped / "toy.md").read_text()  # the card names the command that made it
     # Other settings are another measurement: evaluated afresh.

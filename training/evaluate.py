@@ -20,7 +20,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -171,41 +171,51 @@ def _scores(pred_inside: np.ndarray, pred_surface: np.ndarray, true_inside: np.n
 
 
 def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None = None, resolution: int = 128,
-                      seed: int = 0) -> dict[str, dict[str, float]]:
-    """Mean metrics over the targets of one sequence, per method."""
+                      seed: int = 0, methods: Sequence[str] = METHODS) -> dict[str, dict[str, float]]:
+    """Mean metrics over the targets of one sequence, per method (those of ``methods``)."""
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        raise ValueError(f"unknown methods {unknown} (known: {', '.join(METHODS)})")
     source = seq.frames[0]
     norm = Normalization.of_points(np.asarray(source.mesh.vertices))
     probe = iou_points(IOU_POINTS, seed)  # normalized space
     probe_obj = norm.to_object(probe)
     rig = rigger.rig(source.mesh, seed=seed)
-    src_inside = source.inside(probe_obj)
-    src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))
+    if "source_unchanged" in methods:
+        src_inside = source.inside(probe_obj)
+        src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))
     rest_verts = norm.to_normalized(source.mesh.vertices)
-    track = rigger.tracker(rig, source.mesh.vertices, source.mesh.faces)  # as the add-on bakes
+    if "keep_my_mesh" in methods:
+        track = rigger.tracker(rig, source.mesh.vertices, source.mesh.faces)  # as the add-on bakes
     targets = list(range(1, len(seq.frames)))
     if max_targets and len(targets) > max_targets:
         targets = sorted(set(np.linspace(1, len(seq.frames) - 1, max_targets).round().astype(int).tolist()))
-    per_method: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS}
+    per_method: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS if m in methods}
     for t in targets:
         target = seq.frames[t]
         true_inside = target.inside(probe_obj)
         true_surface = norm.to_normalized(surface_samples(target.mesh, CHAMFER_POINTS, seed + 2 + t))
         pose = rigger.pose_of(target.mesh, rig, seed=seed)
-        pred_inside = rigger.occupancy(rig, probe_obj, decoded=rigger.decode(rig, pose)) > 0.5
-        mesh = rigger.repose(rig, pose, resolution=resolution)
-        pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, seed + 3)) if len(mesh.faces)
-                        else np.zeros((0, 3)))
-        per_method["canor"].append(_scores(pred_inside, pred_surface, true_inside, true_surface))
-        per_method["source_unchanged"].append(_scores(src_inside, src_surface, true_inside, true_surface))
+        if "canor" in methods:
+            pred_inside = rigger.occupancy(rig, probe_obj, decoded=rigger.decode(rig, pose)) > 0.5
+            mesh = rigger.repose(rig, pose, resolution=resolution)
+            pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, seed + 3)) if len(mesh.faces)
+                            else np.zeros((0, 3)))
+            per_method["canor"].append(_scores(pred_inside, pred_surface, true_inside, true_surface))
+        if "source_unchanged" in methods:
+            per_method["source_unchanged"].append(_scores(src_inside, src_surface, true_inside, true_surface))
         skinned = trimesh.Trimesh(blob_skinning(rest_verts, rig.blobs, rigger.posed_blobs(rig, pose).to("cpu")),
                                   source.mesh.faces, process=False)
-        skinned_surface = surface_samples(skinned, CHAMFER_POINTS, seed + 4)
-        per_method["blob_skinning"].append(_scores(winding_inside(skinned, probe), skinned_surface, true_inside,
-                                                   true_surface))
-        kept = trimesh.Trimesh(norm.to_normalized(track(pose)), source.mesh.faces, process=False)
-        per_method["keep_my_mesh"].append(_scores(winding_inside(kept, probe), surface_samples(kept, CHAMFER_POINTS,
-                                                  seed + 5), true_inside, true_surface)
-                                          | {"folds": _fold_fraction(kept, skinned)})
+        if "blob_skinning" in methods:
+            skinned_surface = surface_samples(skinned, CHAMFER_POINTS, seed + 4)
+            per_method["blob_skinning"].append(_scores(winding_inside(skinned, probe), skinned_surface, true_inside,
+                                                       true_surface))
+        if "keep_my_mesh" in methods:
+            kept = trimesh.Trimesh(norm.to_normalized(track(pose)), source.mesh.faces, process=False)
+            per_method["keep_my_mesh"].append(_scores(winding_inside(kept, probe),
+                                                      surface_samples(kept, CHAMFER_POINTS, seed + 5),
+                                                      true_inside, true_surface)
+                                              | {"folds": _fold_fraction(kept, skinned)})
     keys = {m: (rows[0] if rows else dict.fromkeys(METRICS)) for m, rows in per_method.items()}
     return {m: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys[m]}
             | {"targets": len(rows)} for m, rows in per_method.items()}
@@ -220,21 +230,25 @@ def _fold_fraction(mesh: trimesh.Trimesh, reference: trimesh.Trimesh) -> float:
 
 
 def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | None = None, resolution: int = 128,
-             log=print) -> dict:
-    """Per-sequence and mean metrics for every method, as a JSON-ready dict."""
+             log=print, methods: Sequence[str] = METHODS) -> dict:
+    """Per-sequence and mean metrics for every method (of ``methods``), as a JSON-ready dict."""
     rows = {}
     for i, seq in enumerate(sequences, 1):
         t0 = time.perf_counter()
-        rows[seq.name] = evaluate_sequence(rigger, seq, max_targets, resolution)
-        log(f"[eval] {i}/{len(sequences)} {seq.name}: CANOR IoU {rows[seq.name]['canor']['iou']:.4f} "
-            f"(unchanged {rows[seq.name]['source_unchanged']['iou']:.4f}) {time.perf_counter() - t0:.0f} s")
-    methods = [m for m in METHODS if all(m in r for r in rows.values())]
-    mean = {m: {k: float(np.mean([r[m][k] for r in rows.values()])) for k in next(iter(rows.values()))[m]
-                if k != "targets"} for m in methods}
-    return {"sequences": rows, "mean": mean, "protocol": {
+        rows[seq.name] = evaluate_sequence(rigger, seq, max_targets, resolution, methods=methods)
+        scores = ", ".join(f"{METHOD_NAMES[m]} {r['iou']:.4f}" for m, r in rows[seq.name].items())
+        log(f"[eval] {i}/{len(sequences)} {seq.name}: IoU {scores} ({time.perf_counter() - t0:.0f} s)")
+    return {"sequences": rows, "mean": mean_rows(rows), "protocol": {
         "source": "frame 0", "targets": f"later frames (at most {max_targets})" if max_targets else "all later frames",
         "iou_points": IOU_POINTS, "iou_cube": "[-1, 1]^3 normalized", "chamfer_points": CHAMFER_POINTS,
         "mesh_resolution": resolution}}
+
+
+def mean_rows(rows: dict[str, dict]) -> dict[str, dict[str, float]]:
+    """The mean over sequences of each metric of every method all sequences have."""
+    methods = [m for m in METHODS if all(m in r for r in rows.values())]
+    return {m: {k: float(np.mean([r[m][k] for r in rows.values()])) for k in next(iter(rows.values()))[m]
+                if k != "targets"} for m in methods}
 
 
 def markdown_table(result: dict) -> str:

@@ -41,6 +41,7 @@ from .evaluate import (
     EvalSequence,
     evaluate,
     markdown_table,
+    mean_rows,
     part_shares,
     procedural_identity_frames,
     run_test_sequences,
@@ -301,7 +302,8 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
          resolution: int = 128, log=print, reuse_evaluation: bool = False) -> dict:
     """Train (or resume), evaluate, and publish ``name`` into ``models_dir``. -> the card's numbers
     ``reuse_evaluation``: keep the published card's evaluation when it measured the same
-    weights on the same split (blob sanity is measured again and the card rewritten)."""
+    weights on the same split (keep my mesh, blob sanity are measured again and the card
+    rewritten)."""
     t0 = time.perf_counter()
     summary = train(cfg, log=log)
     if summary["step"] != cfg.steps:
@@ -312,7 +314,13 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     result = (published_evaluation(models_dir, name, summary["weights_sha256"], sequences, max_targets, resolution)
               if reuse_evaluation else None)
     if result is not None:
-        log(f"[ship] {name}: the published evaluation measured these weights on this split; kept")
+        # The bake is the add-on's tracker, which can change while the weights do not:
+        # its column is always measured again (the others depend on the weights only).
+        log(f"[ship] {name}: the published evaluation measured these weights on this split; kept, "
+            "with keep my mesh measured again")
+        bake = evaluate(rigger, sequences, max_targets, resolution, log=log, methods=("keep_my_mesh",))
+        rows = {seq: row | bake["sequences"][seq] for seq, row in result["sequences"].items()}
+        result = {**result, "sequences": rows, "mean": mean_rows(rows)}
     else:
         result = evaluate(rigger, sequences, max_targets=max_targets, resolution=resolution, log=log)
     identities = None if cfg.data_dir else procedural_identity_frames(cfg.category, cfg.n_identities)
@@ -365,7 +373,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-targets", type=int, default=6, help="target frames per test sequence")
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--reuse-evaluation", action="store_true",
-                        help="keep the published evaluation if it measured these weights (rewrites the card)")
+                        help="keep the published evaluation if it measured these weights (keep my mesh is measured "
+                             "again; rewrites the card)")
     parser.add_argument("overrides", nargs="*", help="key=value TrainConfig overrides")
     args = parser.parse_intermixed_args(argv)
     try:
