@@ -211,17 +211,20 @@ class SurfaceTracker:
             q = q + self._newton_step(field, q).to(q)
         return q - start
 
-    def _unfold(self, skinned: torch.Tensor, correction: torch.Tensor, passes: int = 6) -> torch.Tensor:
+    def _unfold(self, skinned: torch.Tensor, correction: torch.Tensor, passes: int = 6,
+                most: int = 256) -> torch.Tensor:
         """The correction, halved at the corners of every face it turns more than 90° from the
         skinned face (a fold-over), until none is left; after ``passes`` halvings it is dropped
-        at such corners, and if folds still remain the whole correction is (the skinned mesh)."""
+        at the corners of each face that still folds, pass after pass (dropping it can fold a
+        neighbour), so only the folding region falls back to skinning, never the whole frame
+        (unless ``most`` passes did not settle it). Shapes: (W, 3), (W, 3) -> (W, 3)"""
         if self.faces is None or not len(self.faces):
             return correction
         def normals(p: torch.Tensor) -> torch.Tensor:
             t = p[self.faces]  # (F, 3, 3)
             return torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
         n_skin = normals(skinned)
-        for i in range(2 * passes):
+        for i in range(passes + most):
             folded = (normals(skinned + correction) * n_skin).sum(-1) < 0  # (F,)
             if not folded.any():
                 return correction

@@ -79,6 +79,36 @@ def test_tracking_trusts_the_decoder_only_where_it_reproduced_the_rest_surface()
     assert (ungated[unsure] < 0.245).all()  # ungated, its rest error pulled them in, against the swelling
 
 
+def test_fold_guard_falls_back_to_skinning_only_where_the_correction_folds():
+    """A disk of a plane slid sideways (its rim folds) inside a correction off the plane
+    (which folds nothing): the guard backs the correction off around the rim until no face
+    folds, and leaves the rest of the mesh's correction as it was (it used to drop the whole
+    frame's correction when its few passes did not settle)."""
+    n = 41
+    g = np.linspace(-0.4, 0.4, n)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    verts = np.stack([X.ravel(), Y.ravel(), np.zeros(n * n)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    track = SurfaceTracker(verts, faces, one_blob(s=1.0), iterations=0)
+    p = torch.as_tensor(verts, dtype=torch.float32)
+    correction = torch.zeros_like(p)
+    correction[:, 2] = 0.01
+    correction[(p[:, :2] - torch.tensor([-0.1, 0.0])).norm(dim=-1) < 0.25, 0] += 0.06  # 3 edges
+
+    def normals(q):
+        t = q[torch.from_numpy(faces)]
+        return torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+
+    out = track._unfold(p, correction)
+    assert not ((normals(p + out) * normals(p)).sum(-1) < 0).any()
+    far = p[:, 0] > 0.2
+    assert torch.equal(out[far], correction[far])
+    backed_off = (out - correction).norm(dim=-1) > 1e-9
+    assert 0 < backed_off.sum() < 0.5 * len(p)  # the disk is 29 % of the plane; the rest stands
+
+
 @pytest.fixture(scope="module")
 def rigger(fitted, tmp_path_factory):
     model, _ = fitted
