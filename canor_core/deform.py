@@ -127,6 +127,11 @@ class SurfaceTracker:
     seeded subset of them and spread to the rest over the mesh's edges (it is smoothed
     anyway): a 10k-vertex mesh costs the decoder about a fifth of the queries.
 
+    With a rest field (``set_rest_field``) only the decoded surface's change from the rest
+    pose is tracked, and trusted as far as the decoder reproduced the rest surface at each
+    vertex: the pull fades with the rest pull's length, to nothing at ``rest_tolerance``
+    (normalized units; the default is the reach of two steps of 0.02; None: no fading).
+
     Shapes: rest_vertices (V, 3) normalized space, faces (F, 3) or None.
     """
 
@@ -152,6 +157,8 @@ class SurfaceTracker:
         self.averaging = _edge_averaging(len(self.points), None if self.faces is None else self.faces.numpy())
         self.iterations, self.max_step, self.chunk = iterations, max_step, chunk
         self.smoothing, self.spread, self.motion_scale = smoothing, spread, motion_scale
+        if rest_tolerance is not None and not rest_tolerance > 0:
+            raise ValueError(f"rest_tolerance must be positive or None (no fading); got {rest_tolerance!r}")
         self.rest_tolerance = rest_tolerance
         W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
@@ -259,7 +266,7 @@ class SurfaceTracker:
                 A = _blob_motions(self.rest, posed.detach().to("cpu"))[0][0]
                 A_blend = torch.einsum("sk,kij->sij", w, A.to(w))  # (S, 3, 3)
                 pull = pull - torch.einsum("sij,sj->si", A_blend, self.rest_pull)
-                if self.rest_tolerance:
+                if self.rest_tolerance is not None:
                     # The decoder's confidence: where it missed the rest surface, it does not
                     # know this part, and its pull there in a pose is trusted less, down to
                     # nothing where it missed by ``rest_tolerance`` (the pull's reach, 2 steps).

@@ -66,6 +66,10 @@ def test_tracking_trusts_the_decoder_only_where_it_reproduced_the_rest_surface()
     def posed_field(p):  # the pose swells the sphere to 0.28 (everywhere, carried by the blob)
         return 20.0 * (0.28 - (p - shift).norm(dim=-1))
 
+    for bad in (0.0, -0.04):
+        with pytest.raises(ValueError, match="rest_tolerance"):
+            SurfaceTracker(sphere.vertices, sphere.faces, rest, rest_tolerance=bad)
+
     def radii(rest_tolerance):
         track = SurfaceTracker(sphere.vertices, sphere.faces, rest, iterations=2, smoothing=0,
                                rest_tolerance=rest_tolerance)
@@ -81,9 +85,9 @@ def test_tracking_trusts_the_decoder_only_where_it_reproduced_the_rest_surface()
 
 def test_fold_guard_falls_back_to_skinning_only_where_the_correction_folds():
     """A disk of a plane slid sideways (its rim folds) inside a correction off the plane
-    (which folds nothing): the guard backs the correction off around the rim until no face
-    folds, and leaves the rest of the mesh's correction as it was (it used to drop the whole
-    frame's correction when its few passes did not settle)."""
+    (which folds nothing): the guard backs the correction off on the disk and its rim until no
+    face folds, and leaves the rest of the mesh's correction as it was (it used to drop the
+    whole frame's correction when its few passes did not settle)."""
     n = 41
     g = np.linspace(-0.4, 0.4, n)
     X, Y = np.meshgrid(g, g, indexing="ij")
@@ -174,9 +178,11 @@ def test_tracking_keeps_a_gltf_characters_split_vertices_together_and_folds_noth
     assert len(verts) > 2 * (group.max() + 1)  # mostly split vertices
     rigger = Rigger.load("animals")
     rig = rigger.rig((verts, faces), seed=0)
-    # Ungated (the animal model barely knows a witch, so its confidence would keep the mesh
-    # skinned): the correction is as large as the decoder makes it, a test of the welding.
+    # Ungated (the animal model barely knows a witch, so its confidence keeps the mesh nearly
+    # skinned): the correction is as large as the decoder makes it, a test of the welding. The
+    # add-on's default (gated) tracker must keep the copies together and fold nothing too.
     track = rigger.tracker(rig, verts, faces, rest_tolerance=None)
+    default = rigger.tracker(rig, verts, faces)
     skin = rigger.tracker(rig, verts, faces, iterations=0)
     height = np.ptp(verts, 0).max()
     top = np.argsort(rig.rest_pose().location[:, 2])[-3:]
@@ -194,13 +200,14 @@ def test_tracking_keeps_a_gltf_characters_split_vertices_together_and_folds_noth
         pose.location[top[2]] -= np.array([0.0, 0.0, 0.6]) * amount * height
         out, skinned = track(pose), skin(pose)
         assert np.abs(out - skinned).max() > 1e-3 * height  # the tracker did correct the mesh
-        center = np.zeros((group.max() + 1, 3))
-        np.add.at(center, group, out)
-        center /= np.bincount(group)[:, None]
-        assert np.linalg.norm(out - center[group], axis=1).max() < 1e-5  # copies stay together
         flipped_by_skin = (normals(skinned) * rest_normals).sum(1) < 0
-        folded = ((normals(out) * normals(skinned)).sum(1) < 0) & real & ~flipped_by_skin
-        assert folded.sum() == 0
+        for moved in (out, default(pose)):
+            center = np.zeros((group.max() + 1, 3))
+            np.add.at(center, group, moved)
+            center /= np.bincount(group)[:, None]
+            assert np.linalg.norm(moved - center[group], axis=1).max() < 1e-5  # copies stay together
+            folded = ((normals(moved) * normals(skinned)).sum(1) < 0) & real & ~flipped_by_skin
+            assert folded.sum() == 0
 
 
 def test_skinning_weights_can_leave_blobs_out():

@@ -50,11 +50,22 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     run = Path(Rigger.load(shipped / "toy.safetensors").metadata["train_config"]["out_dir"])
     args = ["toy", "--preset", "test", "--models-dir", str(shipped), "--max-targets", "2", "--resolution", "32",
             f"out_dir={run}", f"cache_dir={run.parent / 'cache'}", "data_workers=1", "--reuse-evaluation"]
+    # Mark the card: a decoded-re-pose number that must be kept, deformation numbers that must
+    # be measured again (the add-on's skinning and tracker can change while the weights do not).
+    edited = json.loads((shipped / "toy.json").read_text())
+    seq = next(iter(edited["evaluation"]["sequences"]))
+    edited["evaluation"]["sequences"][seq]["canor"]["iou"] = 0.123
+    edited["evaluation"]["sequences"][seq]["keep_my_mesh"]["iou"] = 0.0
+    edited["evaluation"]["sequences"][seq]["blob_skinning"]["cd_l1"] = 9.0
+    (shipped / "toy.json").write_text(json.dumps(edited))
     capsys.readouterr()
     assert main(args) == 0
     assert "published evaluation measured these weights on this split; kept" in capsys.readouterr().out
-    # ... with the bake measured again: the tracker is the same here, so are its numbers.
-    assert json.loads((shipped / "toy.json").read_text())["evaluation"] == before["evaluation"]
+    after = json.loads((shipped / "toy.json").read_text())["evaluation"]
+    row, was = after["sequences"][seq], before["evaluation"]["sequences"][seq]
+    assert row["canor"]["iou"] == 0.123  # kept as published
+    assert row["keep_my_mesh"] == was["keep_my_mesh"] and row["blob_skinning"] == was["blob_skinning"]  # measured
+    assert after["mean"]["canor"]["iou"] == np.mean([r["canor"]["iou"] for r in after["sequences"].values()])
     assert "--reuse-evaluation" not in (shipped / "toy.md").read_text()  # the card names the command that made it
     # Other settings are another measurement: evaluated afresh.
     assert main([a if a != "32" else "24" for a in args]) == 0

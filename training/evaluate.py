@@ -170,9 +170,19 @@ def _scores(pred_inside: np.ndarray, pred_surface: np.ndarray, true_inside: np.n
     return {"iou": volumetric_iou(pred_inside, true_inside), **chamfer(pred_surface, true_surface)}
 
 
+def target_frames(n_frames: int, max_targets: int | None = None) -> list[int]:
+    """The target frames of a sequence of ``n_frames`` (frame 0 is the source): every later
+    frame, or ``max_targets`` of them evenly spaced, the last included."""
+    targets = list(range(1, n_frames))
+    if max_targets and len(targets) > max_targets:
+        targets = sorted(set(np.linspace(1, n_frames - 1, max_targets).round().astype(int).tolist()))
+    return targets
+
+
 def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None = None, resolution: int = 128,
                       seed: int = 0, methods: Sequence[str] = METHODS) -> dict[str, dict[str, float]]:
     """Mean metrics over the targets of one sequence, per method (those of ``methods``)."""
+    methods = tuple(methods)
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ValueError(f"unknown methods {unknown} (known: {', '.join(METHODS)})")
@@ -187,9 +197,7 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
     rest_verts = norm.to_normalized(source.mesh.vertices)
     if "keep_my_mesh" in methods:
         track = rigger.tracker(rig, source.mesh.vertices, source.mesh.faces)  # as the add-on bakes
-    targets = list(range(1, len(seq.frames)))
-    if max_targets and len(targets) > max_targets:
-        targets = sorted(set(np.linspace(1, len(seq.frames) - 1, max_targets).round().astype(int).tolist()))
+    targets = target_frames(len(seq.frames), max_targets)
     per_method: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS if m in methods}
     for t in targets:
         target = seq.frames[t]
@@ -246,6 +254,8 @@ def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | N
 
 def mean_rows(rows: dict[str, dict]) -> dict[str, dict[str, float]]:
     """The mean over sequences of each metric of every method all sequences have."""
+    if not rows:
+        return {}
     methods = [m for m in METHODS if all(m in r for r in rows.values())]
     return {m: {k: float(np.mean([r[m][k] for r in rows.values()])) for k in next(iter(rows.values()))[m]
                 if k != "targets"} for m in methods}

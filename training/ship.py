@@ -302,8 +302,8 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
          resolution: int = 128, log=print, reuse_evaluation: bool = False) -> dict:
     """Train (or resume), evaluate, and publish ``name`` into ``models_dir``. -> the card's numbers
     ``reuse_evaluation``: keep the published card's evaluation when it measured the same
-    weights on the same split (keep my mesh, blob sanity are measured again and the card
-    rewritten)."""
+    weights on the same split (blob skinning, keep my mesh and blob sanity are measured again
+    and the card rewritten)."""
     t0 = time.perf_counter()
     summary = train(cfg, log=log)
     if summary["step"] != cfg.steps:
@@ -314,11 +314,13 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     result = (published_evaluation(models_dir, name, summary["weights_sha256"], sequences, max_targets, resolution)
               if reuse_evaluation else None)
     if result is not None:
-        # The bake is the add-on's tracker, which can change while the weights do not:
-        # its column is always measured again (the others depend on the weights only).
+        # The bake and blob skinning are the add-on's deformation code, which can change while
+        # the weights do not: those columns are always measured again, side by side (the decoded
+        # re-pose and the unchanged source are the weights' and the data's alone).
         log(f"[ship] {name}: the published evaluation measured these weights on this split; kept, "
-            "with keep my mesh measured again")
-        bake = evaluate(rigger, sequences, max_targets, resolution, log=log, methods=("keep_my_mesh",))
+            "with blob skinning and keep my mesh measured again")
+        bake = evaluate(rigger, sequences, max_targets, resolution, log=log,
+                        methods=("blob_skinning", "keep_my_mesh"))
         rows = {seq: row | bake["sequences"][seq] for seq, row in result["sequences"].items()}
         result = {**result, "sequences": rows, "mean": mean_rows(rows)}
     else:
@@ -373,8 +375,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-targets", type=int, default=6, help="target frames per test sequence")
     parser.add_argument("--resolution", type=int, default=128)
     parser.add_argument("--reuse-evaluation", action="store_true",
-                        help="keep the published evaluation if it measured these weights (keep my mesh is measured "
-                             "again; rewrites the card)")
+                        help="keep the published evaluation if it measured these weights (blob skinning and keep "
+                             "my mesh are measured again; rewrites the card)")
     parser.add_argument("overrides", nargs="*", help="key=value TrainConfig overrides")
     args = parser.parse_intermixed_args(argv)
     try:
