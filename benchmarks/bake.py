@@ -91,9 +91,10 @@ def main(argv=None) -> int:
 
     def skinning():
         skin = rigger.tracker(rig, mesh.vertices, mesh.faces, iterations=0)
+        blobs = api.blobs_of(root)  # once, as the bake does
         for f in range(1, args.frames + 1):
             scene.frame_set(f)
-            skin(api.read_pose(root, api.blobs_of(root), update=False))
+            skin(api.read_pose(root, blobs, update=False))
             yield f
 
     rows = [("blob skinning only (baseline)", per_frame(skinning))]

@@ -3,10 +3,9 @@
     python benchmarks/keep_my_mesh.py animals --variant ungated:rest_tolerance=null --variant default:
 
 Per test clip (the split the model's card reports, frame 0 the source, ``--max-targets``
-later frames the targets, the card's number by default, as ``training.evaluate``), every
-variant re-poses the source mesh
-with the same rig and the same poses; each is scored with the paper's metrics against the
-target and against blob skinning. A variant is ``name:key=value,...`` of ``SurfaceTracker``
+later frames the targets, the card's number by default), every variant re-poses the source
+mesh with the same rig and the same poses, scored by ``training.evaluate.evaluate_sequence``
+against the target and compared with blob skinning. A variant is ``name:key=value,...`` of ``SurfaceTracker``
 options (``name:`` alone is the add-on's default). Prints, per variant, the mean IoU and
 CD-L1 and the clips on which it is worse than skinning (IoU lower or CD-L1 higher); with
 ``--json`` the per-clip rows as well. This measures accuracy, so timings are not reported.
@@ -22,16 +21,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
-from canor_core.deform import blob_skinning  # noqa: E402
-from canor_core.inference import MODELS_DIR, Normalization, surface_samples  # noqa: E402
-from training.evaluate import run_test_sequences, target_frames  # noqa: E402
-from training.geometry import winding_inside  # noqa: E402
-from training.metrics import CHAMFER_POINTS, IOU_POINTS, chamfer, iou_points, volumetric_iou  # noqa: E402
+from canor_core.inference import MODELS_DIR  # noqa: E402
+from training.evaluate import evaluate_sequence, run_test_sequences  # noqa: E402
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -41,13 +36,6 @@ def parse_variant(text: str) -> tuple[str, dict]:
         key, _, value = item.partition("=")
         options[key] = json.loads(value)
     return name, options
-
-
-def scores(mesh: trimesh.Trimesh, probe: np.ndarray, true_inside: np.ndarray, true_surface: np.ndarray,
-           seed: int) -> dict[str, float]:
-    surface = surface_samples(mesh, CHAMFER_POINTS, seed)
-    return {"iou": volumetric_iou(winding_inside(mesh, probe), true_inside),
-            "cd_l1": chamfer(surface, true_surface)["cd_l1"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,31 +63,16 @@ def main(argv: list[str] | None = None) -> int:
     if not sequences:
         parser.error("no test clip to measure (see --clips, --limit)")
     rows: dict[str, dict] = {}
-    probe = iou_points(IOU_POINTS, 0)
     for i, seq in enumerate(sequences, 1):
         t0 = time.perf_counter()
-        source = seq.frames[0]
-        norm = Normalization.of_points(np.asarray(source.mesh.vertices))
-        rig = rigger.rig(source.mesh, seed=0)
-        rest = norm.to_normalized(source.mesh.vertices)
-        tracks = {name: rigger.tracker(rig, source.mesh.vertices, source.mesh.faces, **opts)
-                  for name, opts in variants.items()}
-        targets = target_frames(len(seq.frames), args.max_targets)
-        per: dict[str, list] = {name: [] for name in ["skinning", *variants]}
-        for t in targets:
-            target = seq.frames[t]
-            true_inside = target.inside(norm.to_object(probe))
-            # the seeds of training.evaluate.evaluate_sequence: the default variant gives the card's column
-            true_surface = norm.to_normalized(surface_samples(target.mesh, CHAMFER_POINTS, 2 + t))
-            pose = rigger.pose_of(target.mesh, rig, seed=0)
-            skinned = blob_skinning(rest, rig.blobs, rigger.posed_blobs(rig, pose).to("cpu"))
-            per["skinning"].append(scores(trimesh.Trimesh(skinned, source.mesh.faces, process=False), probe,
-                                          true_inside, true_surface, 4))
-            for name, track in tracks.items():
-                kept = trimesh.Trimesh(norm.to_normalized(track(pose)), source.mesh.faces, process=False)
-                per[name].append(scores(kept, probe, true_inside, true_surface, 5))
-        rows[seq.name] = {name: {k: float(np.mean([r[k] for r in rs])) for k in ("iou", "cd_l1")}
-                          for name, rs in per.items()}
+        # training.evaluate's own scoring (same seeds, same rig and poses for every variant):
+        # the default variant gives the card's keep-my-mesh column.
+        row = evaluate_sequence(rigger, seq, args.max_targets, methods=("blob_skinning",))
+        rows[seq.name] = {"skinning": row["blob_skinning"]}
+        for name, options in variants.items():
+            row = evaluate_sequence(rigger, seq, args.max_targets, methods=("keep_my_mesh",),
+                                    tracker_options=options)
+            rows[seq.name][name] = row["keep_my_mesh"]
         line = " ".join(f"{n} {r['iou']:.4f}/{r['cd_l1']:.4f}" for n, r in rows[seq.name].items())
         print(f"[{i}/{len(sequences)}] {seq.name}: {line} ({time.perf_counter() - t0:.0f} s)", flush=True)
     print(f"\n{args.model}: {len(rows)} clips, at most {args.max_targets} targets each")

@@ -180,8 +180,10 @@ def target_frames(n_frames: int, max_targets: int | None = None) -> list[int]:
 
 
 def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None = None, resolution: int = 128,
-                      seed: int = 0, methods: Sequence[str] = METHODS) -> dict[str, dict[str, float]]:
-    """Mean metrics over the targets of one sequence, per method (those of ``methods``)."""
+                      seed: int = 0, methods: Sequence[str] = METHODS,
+                      tracker_options: dict | None = None) -> dict[str, dict[str, float]]:
+    """Mean metrics over the targets of one sequence, per method (those of ``methods``).
+    ``tracker_options``: ``SurfaceTracker`` options for keep my mesh (default: the add-on's)."""
     methods = tuple(methods)
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
@@ -196,7 +198,7 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))
     rest_verts = norm.to_normalized(source.mesh.vertices)
     if "keep_my_mesh" in methods:
-        track = rigger.tracker(rig, source.mesh.vertices, source.mesh.faces)  # as the add-on bakes
+        track = rigger.tracker(rig, source.mesh.vertices, source.mesh.faces, **(tracker_options or {}))
     targets = target_frames(len(seq.frames), max_targets)
     per_method: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS if m in methods}
     for t in targets:
