@@ -45,6 +45,11 @@ class CanorConfig:
     # Octaves of γ(local) in the augmented blob features (None: pe_freqs). local is in units
     # of the radius, so high octaves make the loss very steep in s.
     augment_freqs: int | None = None
+    # Deviation from the paper (False = points only): surface samples carry their unit normals
+    # (channels 3:6 of every point array the model reads). The encoder embeds them with γ(p),
+    # and the local path reads each neighbour's normal and the query's signed distance to its
+    # tangent plane, so the decoder need not infer the surface's side from point spacing.
+    point_normals: bool = False
 
     def __post_init__(self) -> None:
         positive = ("n_blobs", "dim", "n_heads", "n_points", "encoder_blocks", "knn",
@@ -68,6 +73,8 @@ class CanorConfig:
             raise ConfigError("local_scale must be positive")
         if self.augment_freqs is not None and (not isinstance(self.augment_freqs, int) or self.augment_freqs < 0):
             raise ConfigError(f"augment_freqs must be None or an integer >= 0, got {self.augment_freqs!r}")
+        if not isinstance(self.point_normals, bool):
+            raise ConfigError(f"point_normals must be true or false, got {self.point_normals!r}")
         if self.knn > self.n_points:
             raise ConfigError(f"knn ({self.knn}) cannot exceed n_points ({self.n_points})")
 
@@ -79,6 +86,11 @@ class CanorConfig:
     def pe_dim(self) -> int:
         """Width of γ(p) for a 3-D point: the point itself plus sin and cos per octave."""
         return 3 + 3 * 2 * self.pe_freqs
+
+    @property
+    def point_channels(self) -> int:
+        """Channels of a surface sample: xyz, then the unit normal when ``point_normals``."""
+        return 6 if self.point_normals else 3
 
     @property
     def augment_octaves(self) -> int:

@@ -11,33 +11,36 @@ from torch import nn
 from .attention import MLP, Attention
 from .blobs import Blobs
 from .config import CanorConfig
-from .deform import carry_points, skinning_weights
+from .deform import carry_normals, carry_points, skinning_weights
 from .geometry import grid_points, positional_encoding
 from .voxelize import voxelize
 
 LOCAL_BUDGET = 2 ** 24  # floats per (chunk, k, C) tensor of the local path (and (chunk, N) distances)
 
-LocalContext = tuple[torch.Tensor, torch.Tensor]  # carried source points (B, N, 3), their features (B, N, C)
+# Carried source points (B, N, P): xyz, then their unit normals when cfg.point_normals; their features (B, N, C).
+LocalContext = tuple[torch.Tensor, torch.Tensor]
 
 
 class LocalDetail(nn.Module):
     """Attention of each query to its k nearest carried source points (a deviation from the
     paper, ``CanorConfig.local_k``): keys and values are the points' features plus an
     embedding of the query-to-point offset, so a query near the surface reads the local
-    geometry directly. Neighbours are chosen by distance, then gathered by flat index."""
+    geometry directly. With ``normals`` the embedding also reads the point's unit normal and
+    the query's signed distance to its tangent plane. Neighbours are chosen by distance, then
+    gathered by flat index."""
 
-    def __init__(self, dim: int, k: int, scale: float):
+    def __init__(self, dim: int, k: int, scale: float, normals: bool = False):
         super().__init__()
-        self.k, self.scale = k, scale
+        self.k, self.scale, self.normals = k, scale, normals
         self.norm_q = nn.LayerNorm(dim)
         self.to_q = nn.Linear(dim, dim, bias=False)
         self.norm_context = nn.LayerNorm(dim)
         self.to_kv = nn.Linear(dim, 2 * dim, bias=False)
-        self.offset = MLP(4, dim, dim)
+        self.offset = MLP(8 if normals else 4, dim, dim)
         self.out = nn.Linear(dim, dim)
 
     def context_kv(self, context: LocalContext) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Shapes: -> points (B, N, 3), keys (B, N, C), values (B, N, C)"""
+        """Shapes: -> points (B, N, P), keys (B, N, C), values (B, N, C)"""
         points, features = context
         k, v = self.to_kv(self.norm_context(features)).chunk(2, dim=-1)
         return points, k, v
@@ -47,13 +50,17 @@ class LocalDetail(nn.Module):
         """Shapes: h (B, Q, C), queries (B, Q, 3) -> (B, Q, C)"""
         points, keys, values = kv
         B, Q, C = h.shape
-        N = points.shape[1]
+        N, P = points.shape[1:]
         with torch.no_grad():
-            idx = torch.cdist(queries, points).topk(self.k, dim=-1, largest=False).indices  # (B, Q, k)
+            idx = torch.cdist(queries, points[..., :3]).topk(self.k, dim=-1, largest=False).indices  # (B, Q, k)
         flat = (idx + torch.arange(B, device=idx.device)[:, None, None] * N).reshape(-1)  # (B·Q·k,)
-        near = points.reshape(B * N, 3)[flat].view(B, Q, self.k, 3)
-        rel = (queries[:, :, None, :] - near) / self.scale  # (B, Q, k, 3)
-        pos = self.offset(torch.cat([rel, rel.norm(dim=-1, keepdim=True)], dim=-1))  # (B, Q, k, C)
+        near = points.reshape(B * N, P)[flat].view(B, Q, self.k, P)
+        rel = (queries[:, :, None, :] - near[..., :3]) / self.scale  # (B, Q, k, 3)
+        parts = [rel, rel.norm(dim=-1, keepdim=True)]
+        if self.normals:
+            normal = near[..., 3:6]
+            parts += [normal, (rel * normal).sum(-1, keepdim=True)]  # signed distance to the tangent plane
+        pos = self.offset(torch.cat(parts, dim=-1))  # (B, Q, k, C)
         k = keys.reshape(B * N, C)[flat].view(B, Q, self.k, C) + pos
         v = values.reshape(B * N, C)[flat].view(B, Q, self.k, C) + pos
         q = self.to_q(self.norm_q(h))  # (B, Q, C)
@@ -108,7 +115,7 @@ class Decoder(nn.Module):
         self.query_attn = Attention(d, cfg.n_heads)
         self.norm_query = nn.LayerNorm(d)
         self.occupancy_head = MLP(d, cfg.mlp_ratio * d, 1)
-        self.local = LocalDetail(d, cfg.local_k, cfg.local_scale) if cfg.local_k else None
+        self.local = LocalDetail(d, cfg.local_k, cfg.local_scale, cfg.point_normals) if cfg.local_k else None
 
     @property
     def background_weight(self) -> torch.Tensor:
@@ -129,8 +136,8 @@ class Decoder(nn.Module):
         ``source``: the source's points and the blobs they were encoded with, which the local
         path (``cfg.local_k``) carries to ``blobs``' pose; ignored by the paper's decoder.
 
-        Shapes: blobs (B, K), features F (B, N, C), source ((B, N, 3), (B, K))
-            -> tokens (B, G, C), grid_weights (B, G), local (carried points (B, N, 3), F) or None
+        Shapes: blobs (B, K), features F (B, N, C), source ((B, N, P), (B, K))
+            -> tokens (B, G, C), grid_weights (B, G), local (carried points (B, N, P), F) or None
         """
         if self.cfg.identity_conditioning and features is None:
             raise ValueError("this model is identity-conditioned: pass the source's point features")
@@ -138,9 +145,13 @@ class Decoder(nn.Module):
         if self.local is not None:
             if source is None or features is None:
                 raise ValueError("this model has a local path: pass the source's points, blobs and features")
-            points, rest = source
+            samples, rest = source
+            points = samples[..., :3]
             weights = skinning_weights(points, rest, self.cfg.kernel_c)  # (B, N, K)
-            local = (carry_points(points, weights, rest, blobs), features)
+            carried = carry_points(points, weights, rest, blobs)
+            if self.cfg.point_normals:
+                carried = torch.cat([carried, carry_normals(samples[..., 3:6], weights, rest, blobs)], dim=-1)
+            local = (carried, features)
         grid_feats, grid_weights = self.voxelize(blobs)  # (B, G, C), (B, G)
         grid_pe = self.grid_pe(positional_encoding(self.grid, self.cfg.pe_freqs))  # (G, C)
         tokens = self.token_in(self.norm_grid(grid_feats)) + grid_pe  # (B, G, C)

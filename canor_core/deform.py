@@ -21,6 +21,7 @@ from collections.abc import Callable
 import numpy as np
 import scipy.sparse
 import torch
+import torch.nn.functional as F
 
 from .blobs import Blobs
 from .geometry import quaternion_to_matrix
@@ -68,6 +69,17 @@ def carry_points(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed
     offset = points[:, :, None, :] - x0[:, None]  # (B, V, K, 3)
     moved = torch.einsum("bkij,bvkj->bvki", A, offset) + x1[:, None]  # (B, V, K, 3)
     return (weights[..., None] * moved).sum(2)
+
+
+def carry_normals(normals: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
+    """Unit normals turned with the blobs' motions (the blend of their linear parts, then
+    renormalized: exact for rotations and uniform radius edits).
+
+    Shapes: normals (B, V, 3), weights (B, V, K), rest / posed (B, K) -> (B, V, 3)
+    """
+    A, _, _ = _blob_motions(rest.to(normals), posed.to(normals))
+    turned = torch.einsum("bvk,bkij,bvj->bvi", weights, A, normals)
+    return F.normalize(turned, dim=-1)
 
 
 def _blend(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:

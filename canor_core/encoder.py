@@ -30,7 +30,8 @@ class Encoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         d, e = cfg.dim, cfg.pe_dim
-        self.features = PointTransformer(d, cfg.encoder_blocks, cfg.knn, e, cfg.mlp_ratio)
+        # The points' embedding reads γ(p), and each point's unit normal when cfg.point_normals.
+        self.features = PointTransformer(d, cfg.encoder_blocks, cfg.knn, e + cfg.point_channels - 3, cfg.mlp_ratio)
         self.codebook = nn.Parameter(torch.randn(cfg.n_blobs, d))  # Q, one token per blob
         self.phi = MLP(d + e, d, d)
         self.head_x = MLP(e, d, 3)
@@ -44,16 +45,22 @@ class Encoder(nn.Module):
             nn.init.zeros_(head[-1].bias)
         self.register_buffer("identity_q", torch.tensor(IDENTITY_QUATERNION), persistent=False)
 
-    def point_features(self, points: torch.Tensor) -> torch.Tensor:
-        """Shapes: points (B, N, 3) -> F (B, N, C)"""
-        return self.features(points, positional_encoding(points, self.cfg.pe_freqs))
+    def _features(self, samples: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Shapes: samples (B, N, cfg.point_channels) -> xyz (B, N, 3), γ(xyz) (B, N, E), F (B, N, C)"""
+        points = samples[..., :3]
+        pe = positional_encoding(points, self.cfg.pe_freqs)  # (B, N, E)
+        embedded = torch.cat([pe, samples[..., 3:]], dim=-1) if self.cfg.point_normals else pe
+        return points, pe, self.features(points, embedded)
 
-    def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor | Blobs]:
-        """Shapes: points (B, N, 3) -> blobs (K per batch), features F (B, N, C), attention W (B, K, N)"""
-        B, N, _ = points.shape
+    def point_features(self, samples: torch.Tensor) -> torch.Tensor:
+        """Shapes: samples (B, N, cfg.point_channels) -> F (B, N, C)"""
+        return self._features(samples)[2]
+
+    def forward(self, samples: torch.Tensor) -> dict[str, torch.Tensor | Blobs]:
+        """Shapes: samples (B, N, cfg.point_channels): xyz, then the unit normal when
+        cfg.point_normals -> blobs (K per batch), features F (B, N, C), attention W (B, K, N)"""
         cfg = self.cfg
-        pe = positional_encoding(points, cfg.pe_freqs)  # (B, N, E)
-        feats = self.features(points, pe)  # (B, N, C)
+        points, pe, feats = self._features(samples)  # (B, N, 3), (B, N, E), (B, N, C)
         logits = torch.einsum("kc,bnc->bkn", self.codebook, feats) / math.sqrt(cfg.dim)  # (B, K, N)
         W = logits.softmax(dim=-1)  # (B, K, N): each token's distribution over the points
         f_pose = W @ pe  # (B, K, E)

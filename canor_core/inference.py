@@ -137,7 +137,7 @@ class Rig:
     """
 
     blobs: Blobs  # (1, K), normalized space: the rest pose and the identity
-    points: np.ndarray  # (N, 3) float32 surface samples, normalized space
+    points: np.ndarray  # (N, P) float32 surface samples, normalized space (P = 6: with unit normals)
     normalization: Normalization
     model_id: str  # fingerprint of the checkpoint that encoded it
     seed: int = 0
@@ -174,7 +174,10 @@ class Rig:
                 raise InputError(f"rig format {data['format_version']} is newer than this canor_core")
             norm = Normalization(tuple(float(c) for c in data["normalization"]["center"]),
                                  float(data["normalization"]["extent"]))
-            points = _finite_array(data["points"], "rig points", (-1, 3)).astype(np.float32)
+            raw = data["points"]
+            first = raw[0] if isinstance(raw, list) and raw else None
+            channels = 6 if isinstance(first, list) and len(first) == 6 else 3  # xyz, or xyz and unit normal
+            points = _finite_array(raw, "rig points", (-1, channels)).astype(np.float32)
             return cls(Blobs.from_dict(data["blobs"]), points, norm, str(data["model_id"]),
                        int(data.get("seed", 0)))
         except (KeyError, TypeError) as exc:
@@ -208,11 +211,13 @@ def _as_vertices_faces(shape: ShapeInput) -> tuple[np.ndarray, np.ndarray | None
                      "a (vertices, faces) pair or an (N, 3) point cloud")
 
 
-def surface_samples(shape: ShapeInput, n: int, seed: int) -> np.ndarray:
+def surface_samples(shape: ShapeInput, n: int, seed: int, normals: bool = False) -> np.ndarray:
     """n points on a mesh's surface (area-weighted) or drawn from a point cloud; seeded.
+    ``normals``: each point also carries the unit normal of its face (by the faces' winding),
+    which needs a mesh; the points are the same as without.
 
     Validates the input: clear ``InputError`` for empty, NaN, degenerate or huge shapes.
-    Shapes: -> (n, 3) float64, object space
+    Shapes: -> (n, 3) float64, object space; (n, 6) with ``normals``
     """
     vertices, faces = _as_vertices_faces(shape)
     if vertices.size == 0:
@@ -230,13 +235,19 @@ def surface_samples(shape: ShapeInput, n: int, seed: int) -> np.ndarray:
                          f"beyond {MAX_ABS_COORD:.0e} they are not a usable mesh (check the units)")
     rng = np.random.default_rng(seed)
     if faces is None or faces.size == 0:
+        if normals:
+            raise InputError("this model reads surface normals: give it a mesh with faces, not a point cloud")
         return vertices[rng.choice(vertices.shape[0], n, replace=vertices.shape[0] < n)]
     if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= vertices.shape[0]:
         raise InputError("the mesh's faces must be triangles indexing its vertices")
     tri, cross = _triangles(vertices, faces)
     if not np.linalg.norm(cross, axis=1).sum() > 0:
         raise InputError("the mesh is degenerate: its faces have zero total area")
-    return _area_samples(tri, cross, n, rng)[0]
+    points, face = _area_samples(tri, cross, n, rng)
+    if not normals:
+        return points
+    normal = cross[face] / np.linalg.norm(cross[face], axis=1, keepdims=True)  # sampled faces have area > 0
+    return np.concatenate([points, normal], axis=1)
 
 
 def _triangles(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -348,9 +359,9 @@ class Rigger:
     @torch.no_grad()
     def rig(self, shape: ShapeInput, seed: int = 0) -> Rig:
         """Encode a mesh or point cloud (object space) into a rig. Same input + seed: same rig."""
-        samples = surface_samples(shape, self.cfg.n_points, seed)
+        samples = self._samples(shape, seed)  # validates the input
         norm = Normalization.of_points(np.asarray(_as_vertices_faces(shape)[0], np.float64))
-        points = norm.to_normalized(samples).astype(np.float32)
+        points = self._normalized(samples, norm)
         enc = self.model.encode(torch.from_numpy(points)[None].to(self.device))
         rig = Rig(enc["blobs"].detach().to("cpu"), points, norm, self.model_id, seed)
         rig._features = enc["features"]
@@ -360,11 +371,21 @@ class Rigger:
     def pose_of(self, shape: ShapeInput, rig: Rig, seed: int = 0) -> Pose:
         """The pose of another shape of the rig's identity (e.g. a later frame), in object
         space, normalized like the rig so that motion is kept."""
-        samples = surface_samples(shape, self.cfg.n_points, seed)
-        points = rig.normalization.to_normalized(samples).astype(np.float32)
+        points = self._normalized(self._samples(shape, seed), rig.normalization)
         blobs = self.model.encode(torch.from_numpy(points)[None].to(self.device))["blobs"]
         b = blobs.to_numpy()
         return Pose(rig.normalization.to_object(b["x"][0]), b["r"][0])
+
+    def _samples(self, shape: ShapeInput, seed: int) -> np.ndarray:
+        """The surface samples the model reads, object space. Shapes: -> (n_points, P)"""
+        return surface_samples(shape, self.cfg.n_points, seed, normals=self.cfg.point_normals)
+
+    @staticmethod
+    def _normalized(samples: np.ndarray, norm: Normalization) -> np.ndarray:
+        """Shapes: (N, P) object space -> (N, P) float32 normalized (normals are unchanged: the scale is uniform)"""
+        out = samples.copy()
+        out[:, :3] = norm.to_normalized(samples[:, :3])
+        return out.astype(np.float32)
 
     def _check_rig(self, rig: Rig) -> None:
         if rig.model_id != self.model_id:
@@ -372,6 +393,9 @@ class Rigger:
                              f"{self.model_id}; rig the mesh again with this model")
         if rig.n_blobs != self.cfg.n_blobs:
             raise InputError(f"the rig has {rig.n_blobs} blobs, the model {self.cfg.n_blobs}")
+        if rig.points.shape[-1] != self.cfg.point_channels:
+            raise InputError(f"the rig's surface samples have {rig.points.shape[-1]} channels, the model reads "
+                             f"{self.cfg.point_channels}; rig the mesh again with this model")
 
     def features(self, rig: Rig) -> torch.Tensor:
         """The rig's point features F (cached; recomputed from its points after a reload)."""

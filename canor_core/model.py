@@ -23,14 +23,17 @@ class CanorModel(nn.Module):
         self.decoder = Decoder(self.cfg)
 
     def encode(self, points: torch.Tensor) -> dict:
-        """Shapes: points (B, N, 3) -> {"blobs": Blobs (B, K), "features": (B, N, C), "attention": (B, K, N)}"""
-        if points.dim() != 3 or points.shape[-1] != 3:
-            raise ValueError(f"points must have shape (B, N, 3), got {tuple(points.shape)}")
+        """Shapes: points (B, N, P) -> {"blobs": Blobs (B, K), "features": (B, N, C), "attention": (B, K, N)};
+        P = cfg.point_channels: xyz, then the unit normal when cfg.point_normals."""
+        P = self.cfg.point_channels
+        if points.dim() != 3 or points.shape[-1] != P:
+            what = "xyz and unit normal" if self.cfg.point_normals else "xyz"
+            raise ValueError(f"points must have shape (B, N, {P}) ({what}), got {tuple(points.shape)}")
         return self.encoder(points)
 
     def decode(self, blobs: Blobs, features: torch.Tensor | None,
                source: tuple[torch.Tensor, Blobs] | None = None) -> dict:
-        """Shapes: blobs (B, K), features (B, N, C), source (points (B, N, 3), their blobs (B, K))
+        """Shapes: blobs (B, K), features (B, N, C), source (points (B, N, P), their blobs (B, K))
             -> {"tokens": (B, G, C), "grid_weights": (B, G), "local": context or None}"""
         return self.decoder(blobs, features, source)
 
@@ -42,7 +45,7 @@ class CanorModel(nn.Module):
         """The training tuple: identity (s, o, f) and point features from the source frame M,
         pose (x, r) from the target frame M'; occupancy of M' at the queries.
 
-        Shapes: source (B, N, 3), target (B, N, 3), queries (B, Q, 3)
+        Shapes: source (B, N, P), target (B, N, P) (P = cfg.point_channels), queries (B, Q, 3)
             -> logits (B, Q), grid_weights (B, G), blobs (B, K), source/target encodings
         """
         src = self.encode(source)

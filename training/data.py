@@ -44,10 +44,13 @@ class SampleSpec:
     grid_res: int = 8
     grid_sub: int = 4  # sub³ points per grid cell for its occupancy fraction
     mesh_res: int = 128  # marching cubes of analytic fields, to sample their surface
+    normals: bool = False  # surface samples carry their unit normals (CanorConfig.point_normals)
 
     def key(self) -> str:
         """Names the cache: changes with any field, and with PREPROCESS_VERSION."""
         doc = {**asdict(self), "version": PREPROCESS_VERSION}
+        if not self.normals:
+            del doc["normals"]  # the caches written before the field existed stay valid
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -55,7 +58,7 @@ class SampleSpec:
 class SequenceSamples:
     """The pools of one sequence, all in its normalized space. T frames.
 
-    Shapes: surface (T, S, 3), uniform (T, U, 3), uniform_occ (T, U), near (T, M, 3),
+    Shapes: surface (T, S, 3) or, with normals, (T, S, 6), uniform (T, U, 3), uniform_occ (T, U), near (T, M, 3),
     near_occ (T, M), grid_occ (T, G); float32 (occupancies as 0/1 or fractions).
     """
 
@@ -98,8 +101,9 @@ def preprocess_frame(mesh: trimesh.Trimesh, inside: Inside, norm: Normalization,
                      rng: np.random.Generator, uniform: np.ndarray) -> dict[str, np.ndarray]:
     """Sample pools of one frame. ``mesh`` gives the surface, ``inside`` the ground truth,
     ``uniform`` the sequence's uniform points (normalized space)."""
-    surf = norm.to_normalized(surface_samples(mesh, spec.n_surface + spec.n_near, int(rng.integers(2**31))))
-    surface, seeds = surf[:spec.n_surface], surf[spec.n_surface:]
+    surf = surface_samples(mesh, spec.n_surface + spec.n_near, int(rng.integers(2**31)), normals=spec.normals)
+    surf[:, :3] = norm.to_normalized(surf[:, :3])
+    surface, seeds = surf[:spec.n_surface], surf[spec.n_surface:, :3]
     sigma = np.repeat(spec.near_sigmas, -(-spec.n_near // len(spec.near_sigmas)))[:spec.n_near, None]
     near = seeds + rng.normal(size=seeds.shape) * sigma
     cells = grid_cell_samples(spec.grid_res, spec.half_extent, spec.grid_sub, dtype=torch.float64)  # (G, sub³, 3)

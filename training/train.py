@@ -31,7 +31,7 @@ import torch.distributed as dist
 from canor_core import PRESETS, CanorConfig, CanorModel, load_checkpoint, save_checkpoint
 from canor_core.errors import CanorError, ConfigError
 
-from .data import CategoryData, PairSampler, load_mesh_category, load_procedural
+from .data import CategoryData, PairSampler, SampleSpec, load_mesh_category, load_procedural
 from .losses import canor_loss
 from .state import load_train_state, read_train_state, save_train_state
 
@@ -255,13 +255,14 @@ def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) ->
 
 
 def load_data(cfg: TrainConfig, log=print) -> CategoryData:
+    spec = SampleSpec(normals=cfg.model_config().point_normals)
     if cfg.data_dir:
         data, _ = load_mesh_category(cfg.data_dir, cfg.test_identities, cfg.frame_step, cfg.max_frames,
-                                     test_clips=cfg.test_clips, seen_test=cfg.test_seen_clips,
+                                     spec=spec, test_clips=cfg.test_clips, seen_test=cfg.test_seen_clips,
                                      cache_dir=cfg.cache_dir, log=log)
         return data
     return load_procedural(cfg.category, cfg.n_identities, cfg.sequences_per_identity, cfg.max_frames,
-                           cache_dir=cfg.cache_dir, workers=cfg.data_workers, log=log)
+                           spec=spec, cache_dir=cfg.cache_dir, workers=cfg.data_workers, log=log)
 
 
 def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[str, Any]:
