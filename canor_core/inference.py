@@ -213,8 +213,9 @@ def _as_vertices_faces(shape: ShapeInput) -> tuple[np.ndarray, np.ndarray | None
 
 def surface_samples(shape: ShapeInput, n: int, seed: int, normals: bool = False) -> np.ndarray:
     """n points on a mesh's surface (area-weighted) or drawn from a point cloud; seeded.
-    ``normals``: each point also carries the unit normal of its face (by the faces' winding),
-    which needs a mesh; the points are the same as without.
+    ``normals``: each point also carries the unit normal of its face, which needs a mesh; the
+    points are the same as without. Normals follow the faces' winding, turned outward as a
+    whole when the mesh encloses a negative volume (wound inside out, e.g. a mirrored object).
 
     Validates the input: clear ``InputError`` for empty, NaN, degenerate or huge shapes.
     Shapes: -> (n, 3) float64, object space; (n, 6) with ``normals``
@@ -247,6 +248,8 @@ def surface_samples(shape: ShapeInput, n: int, seed: int, normals: bool = False)
     if not normals:
         return points
     normal = cross[face] / np.linalg.norm(cross[face], axis=1, keepdims=True)  # sampled faces have area > 0
+    if np.sum((tri[:, 0] - vertices.mean(0)) * cross) < 0:  # 6 × the enclosed volume, signed by the winding
+        normal = -normal
     return np.concatenate([points, normal], axis=1)
 
 

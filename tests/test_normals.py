@@ -29,7 +29,9 @@ def test_samples_carry_outward_unit_normals_at_the_same_points():
     np.testing.assert_allclose(np.linalg.norm(normal, axis=1), 1.0, atol=1e-9)
     radial = plain / np.linalg.norm(plain, axis=1, keepdims=True)
     assert (np.sum(normal * radial, axis=1) > 0.98).all()  # the faces' winding points outward
-    with pytest.raises(InputError, match="needs|surface normals"):
+    inside_out = surface_samples((sphere.vertices, sphere.faces[:, ::-1]), 500, seed=3, normals=True)
+    np.testing.assert_allclose(inside_out[:, 3:], normal)  # a mirrored object's winding is turned outward
+    with pytest.raises(InputError, match="surface normals"):
         surface_samples(sphere.vertices, 100, seed=0, normals=True)  # a point cloud has no faces
 
 

@@ -189,6 +189,11 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
     if model_config.get("augment_freqs") is not None:
         out.append(f"{model_config['augment_freqs']} octaves of γ(local) in the augmented blob features "
                    f"(the paper's encoding has {model_config.get('pe_freqs')})")
+    if model_config.get("point_normals"):
+        out.append("surface samples with their unit normals (`point_normals`: the encoder embeds them, and the "
+                   "local path reads each neighbour's normal and the query's signed distance to its tangent plane; "
+                   "the mesh's faces must be wound consistently; ablation in "
+                   "docs/experiments/2026-12-14-normals.md)")
     if (train_config or {}).get("lambda_cover"):
         out.append(f"the voxel-weight regularizer also at the training queries (`lambda_cover` = "
                    f"{train_config['lambda_cover']}: the blob kernels must match the occupancy near the surface, "
