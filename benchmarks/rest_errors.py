@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from canor_core import Rigger  # noqa: E402
 from canor_core.inference import Normalization  # noqa: E402
 from training.gauges import BOX_PAD, GAUGE_POINTS, _predicted_points, gauge_sequences, union_box_points  # noqa: E402
+from training.procedural import CATEGORIES  # noqa: E402
 
 BANDS = (0.005, 0.01, 0.02, 0.04)  # normalized units
 
@@ -34,7 +35,7 @@ def rest_errors(rigger: Rigger, seq, seed: int = 0) -> dict:
                            pad=BOX_PAD * norm.extent)
     pred, truth = rigger.occupancy(rig, pts) > 0.5, source.inside(pts)
     wrong = pred != truth
-    surface = source.mesh.sample(200_000, seed=seed)
+    surface = source.mesh.sample(1_000_000, seed=seed)  # about 0.001 apart: a floor well below the first band
     dist = cKDTree(surface).query(pts[wrong])[0] / norm.extent
     return {"iou": float((pred & truth).sum() / (pred | truth).sum()), "false_inside": int((pred & ~truth).sum()),
             "false_outside": int((~pred & truth).sum()), "median": float(np.median(dist)),
@@ -49,7 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     rigger = Rigger.load(args.checkpoint)
     category = args.category or rigger.metadata.get("category")
-    rows = [(seq.name, rest_errors(rigger, seq)) for seq in gauge_sequences(category, args.identities)]
+    if category not in CATEGORIES:
+        print(f"error: needs a procedural category ({', '.join(CATEGORIES)}); got {category!r} (--category)",
+              file=sys.stderr)
+        return 2
+    sequences = gauge_sequences(category, args.identities, max_frames=1)  # the rest pose only
+    rows = [(seq.name, rest_errors(rigger, seq)) for seq in sequences]
     keys = list(rows[0][1])
     print("| sequence | " + " | ".join(keys) + " |")
     print("|---" * (len(keys) + 1) + "|")

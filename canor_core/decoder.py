@@ -146,6 +146,9 @@ class Decoder(nn.Module):
             if source is None or features is None:
                 raise ValueError("this model has a local path: pass the source's points, blobs and features")
             samples, rest = source
+            if samples.shape[-1] != self.cfg.point_channels:
+                raise ValueError(f"the source's points must have {self.cfg.point_channels} channels "
+                                 f"(point_normals={self.cfg.point_normals}), got {samples.shape[-1]}")
             points = samples[..., :3]
             weights = skinning_weights(points, rest, self.cfg.kernel_c)  # (B, N, K)
             carried = carry_points(points, weights, rest, blobs)

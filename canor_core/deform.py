@@ -49,14 +49,20 @@ def skinning_weights(points: torch.Tensor, rest: Blobs, c: float = 1.0,
     return w if batched else w[0]
 
 
+def _blob_linear(rest: Blobs, posed: Blobs, power: float = 1.0) -> torch.Tensor:
+    """R'_k diag(σ_k^power) R_kᵀ per blob, σ_k = s'_k / s_k the radius edit: the linear part of
+    each blob's motion (power 1), or what it does to normals (power −1, its inverse transpose).
+    Shapes: -> (B, K, 3, 3)"""
+    R0 = quaternion_to_matrix(rest.r)  # (B, K, 3, 3)
+    R1 = quaternion_to_matrix(posed.r)  # (B, K, 3, 3)
+    sigma = (posed.s / rest.s).expand(-1, -1, 3) ** power  # (B, K, 3)
+    return R1 @ (sigma[..., :, None] * R0.transpose(-1, -2))
+
+
 def _blob_motions(rest: Blobs, posed: Blobs) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-blob affine motion p -> A_k (p − x_k) + x'_k with A_k = R'_k diag(σ_k) R_kᵀ,
     σ_k = s'_k / s_k the radius edit. Shapes: -> A (B, K, 3, 3), x (B, K, 3), x' (B, K, 3)"""
-    R0 = quaternion_to_matrix(rest.r)  # (B, K, 3, 3)
-    R1 = quaternion_to_matrix(posed.r)  # (B, K, 3, 3)
-    sigma = (posed.s / rest.s).expand(-1, -1, 3)  # (B, K, 3)
-    A = R1 @ (sigma[..., :, None] * R0.transpose(-1, -2))  # (B, K, 3, 3)
-    return A, rest.x, posed.x
+    return _blob_linear(rest, posed), rest.x, posed.x
 
 
 def carry_points(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
@@ -72,13 +78,15 @@ def carry_points(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed
 
 
 def carry_normals(normals: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
-    """Unit normals turned with the blobs' motions (the blend of their linear parts, then
-    renormalized: exact for rotations and uniform radius edits).
+    """Unit normals turned with the blobs' motions: the blend of each blob's normal map (the
+    inverse transpose of its linear part, R'_k diag(1/σ_k) R_kᵀ), renormalized. Exact where one
+    blob moves the surface; where blobs blend, the change of the weights is left out, as the
+    points' blend leaves it out of their tangents.
 
     Shapes: normals (B, V, 3), weights (B, V, K), rest / posed (B, K) -> (B, V, 3)
     """
-    A, _, _ = _blob_motions(rest.to(normals), posed.to(normals))
-    turned = torch.einsum("bvk,bkij,bvj->bvi", weights, A, normals)
+    N = _blob_linear(rest.to(normals), posed.to(normals), power=-1.0)  # (B, K, 3, 3)
+    turned = torch.einsum("bvk,bkij,bvj->bvi", weights, N, normals)
     return F.normalize(turned, dim=-1)
 
 

@@ -174,10 +174,13 @@ class Rig:
                 raise InputError(f"rig format {data['format_version']} is newer than this canor_core")
             norm = Normalization(tuple(float(c) for c in data["normalization"]["center"]),
                                  float(data["normalization"]["extent"]))
-            raw = data["points"]
-            first = raw[0] if isinstance(raw, list) and raw else None
-            channels = 6 if isinstance(first, list) and len(first) == 6 else 3  # xyz, or xyz and unit normal
-            points = _finite_array(raw, "rig points", (-1, channels)).astype(np.float32)
+            try:
+                raw = np.asarray(data["points"], dtype=np.float64)
+            except (TypeError, ValueError):
+                raise InputError("rig points is not a numeric array") from None
+            if raw.ndim != 2 or raw.shape[1] not in (3, 6):  # xyz, or xyz and unit normal
+                raise InputError(f"rig points has shape {raw.shape}, expected (N, 3) or (N, 6)")
+            points = _finite_array(raw, "rig points", (-1, raw.shape[1])).astype(np.float32)
             return cls(Blobs.from_dict(data["blobs"]), points, norm, str(data["model_id"]),
                        int(data.get("seed", 0)))
         except (KeyError, TypeError) as exc:
@@ -434,7 +437,7 @@ class Rigger:
         """The decoded pose (grid tokens, and the carried source points of a model with a
         local path); reuse it for many occupancy queries (``occupancy``, ``field``).
 
-        Shapes: -> {"tokens": (1, G, C), "local": None or ((1, N, 3), (1, N, C)), ...}
+        Shapes: -> {"tokens": (1, G, C), "local": None or ((1, N, P), (1, N, C)), ...}
         """
         self._check_rig(rig)
         return self._decode(rig, self.posed_blobs(rig, pose))

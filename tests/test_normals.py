@@ -80,6 +80,22 @@ def test_blobs_turn_normals_with_their_rotation():
     torch.testing.assert_close(turned, expected, atol=1e-5, rtol=0)
 
 
+def test_a_squashed_blob_turns_normals_as_it_turns_the_surface():
+    """Under a per-axis radius edit a normal turns by the inverse transpose, not by the motion."""
+    from canor_core.deform import carry_points
+
+    rest = Blobs(x=torch.zeros(1, 1, 3), r=torch.tensor([[[1.0, 0, 0, 0]]]), s=torch.full((1, 1, 3), 0.3),
+                 o=torch.ones(1, 1), f=torch.zeros(1, 1, 4))
+    posed = Blobs(x=rest.x, r=rest.r, s=torch.tensor([[[0.3, 0.3, 0.15]]]), o=rest.o, f=rest.f)
+    corner = torch.tensor([[[0.0, 0.0, 0.0], [0.1, 0.0, -0.1], [0.0, 0.1, 0.0]]])  # on the plane x + z = 0
+    weights = torch.ones(1, 3, 1)
+    a, b, c = carry_points(corner, weights, rest, posed)[0]
+    truth = torch.nn.functional.normalize(torch.linalg.cross(b - a, c - a), dim=0)
+    truth = truth * torch.sign(truth[0])  # the side the rest normal (1, 0, 1)/√2 points to
+    turned = carry_normals(torch.tensor([[[1.0, 0.0, 1.0]]]) / 2 ** 0.5, weights[:, :1], rest, posed)[0, 0]
+    torch.testing.assert_close(turned, truth, atol=1e-6, rtol=0)
+
+
 def test_a_rig_keeps_its_normals_and_a_model_refuses_a_rig_without_them(tmp_path):
     from canor_core.checkpoint import save_checkpoint
 
@@ -93,6 +109,12 @@ def test_a_rig_keeps_its_normals_and_a_model_refuses_a_rig_without_them(tmp_path
     np.testing.assert_array_equal(again.points, rig.points)
     np.testing.assert_array_equal(with_normals.occupancy(again, mesh.vertices),
                                   with_normals.occupancy(rig, mesh.vertices))
+    for width in (4, 7):
+        with pytest.raises(InputError, match=r"expected \(N, 3\) or \(N, 6\)"):
+            Rig.from_dict({**rig.to_dict(), "points": np.zeros((10, width)).tolist()})
+    with pytest.raises(ValueError, match="6 channels"):  # the model itself, called without a Rigger
+        with_normals.model.decode(rig.blobs, with_normals.features(rig),
+                                  source=(torch.zeros(1, CFG.n_points, 3), rig.blobs))
     foreign = plain.rig(mesh)
     foreign.model_id = with_normals.model_id  # even under the right fingerprint, three channels are refused
     with pytest.raises(InputError, match="channels"):
