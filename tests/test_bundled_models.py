@@ -75,3 +75,31 @@ def test_model_reposes_a_test_shape_closer_than_leaving_it_unchanged(name):
     gap = 1.0 - iou(unchanged, truth)
     assert iou(reposed, truth) > iou(unchanged, truth) + min(0.05, 0.25 * gap), (iou(reposed, truth),
                                                                                   iou(unchanged, truth))
+
+
+def test_scaling_a_blob_grows_its_part_and_keeps_the_rest_of_the_shape():
+    """An animator scaling one empty by 1.3 (the add-on's way to thicken a part): the decoded
+    volume near that blob grows, and the shape away from it stays (issue 10: a radius that
+    resizes a part rather than breaking the shape). Every blob of the quadruped's sample."""
+    from canor_core.inference import Normalization
+
+    rigger = canor_core.load("quadruped")
+    sample = trimesh.load(MODELS_DIR / "quadruped.sample.ply", process=False)
+    rig = rigger.rig(sample)
+    norm = Normalization.of_points(np.asarray(sample.vertices))
+    lo, hi = sample.bounds
+    pad = 0.1 * norm.extent
+    probe = np.random.default_rng(0).uniform(lo - pad, hi + pad, (30_000, 3))
+    rest = rigger.occupancy(rig, probe) > 0.5
+    centres, radii = rig.rest_pose().location, rig.radii()[:, 0]
+    growth, far_iou = [], []
+    for k in range(rig.n_blobs):
+        pose = rig.rest_pose()
+        pose.scale[k] = 1.3
+        scaled = rigger.occupancy(rig, probe, pose) > 0.5
+        dist = np.linalg.norm(probe - centres[k], axis=1)
+        near, far = dist < 2.5 * radii[k], dist > 4 * radii[k]
+        growth.append(scaled[near].sum() / max(rest[near].sum(), 1) - 1)
+        far_iou.append((scaled & rest)[far].sum() / max((scaled | rest)[far].sum(), 1))
+    assert np.median(growth) > 0.05, growth  # the part grows
+    assert min(far_iou) > 0.95, far_iou  # and nothing else breaks
