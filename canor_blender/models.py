@@ -33,14 +33,21 @@ AUTO = "AUTO"  # the model setting that picks the bundled model reproducing the 
 
 
 def rank_models(vertices, faces, names: list[str] | None = None, seed: int = 0) -> list[tuple[str, float]]:
-    """Every bundled model's rest reconstruction of a mesh: the IoU of its decoded rest pose
-    against the mesh's own inside/outside at 8,192 points of the padded bounding box (the
-    inside test is computed once; each model costs one rig and one decode). Best first."""
+    """Every bundled model's fit to a mesh, best first: its rest reconstruction (the IoU of the
+    decoded rest pose against the mesh's own inside/outside at 8,192 points of the padded
+    bounding box) times its blob cover (``Rigger.blob_cover``: do the blobs, the rig the
+    animator gets, tile the mesh at those points). The inside test is computed once; each
+    model costs one rig and one decode.
+
+    The cover factor is what tells categories apart once a decoder reads local geometry well
+    (``point_normals``): such a decoder reconstructs shapes of other categories at rest nearly
+    as well as its own, while its blobs still only tile its own category (README, *Rig*)."""
     from canor_core.inference import rest_fit_points
 
     points, inside = rest_fit_points(vertices, faces, seed=seed)
     scores = []
     for name in names if names is not None else bundled_names():
         rigger = get_rigger(name)
-        scores.append((name, rigger.rest_iou(rigger.rig((vertices, faces), seed=seed), points, inside)))
+        rig = rigger.rig((vertices, faces), seed=seed)
+        scores.append((name, rigger.rest_iou(rig, points, inside) * rigger.blob_cover(rig, points, inside)))
     return sorted(scores, key=lambda item: -item[1])

@@ -27,7 +27,7 @@ class CANOR_PT_main(bpy.types.Panel):
         scores = root.get("canor_model_scores")
         if scores:
             col = layout.column(align=True)
-            col.label(text="Auto pick, rest fit (IoU):")
+            col.label(text="Auto pick, rest fit × blob cover:")
             for name, score in json.loads(scores):
                 col.label(text=f"  {name}: {score:.3f}", icon="CHECKMARK" if name == root.canor.model else "BLANK1")
         row = layout.row(align=True)

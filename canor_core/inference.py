@@ -451,6 +451,20 @@ class Rigger:
         return float((occupied & inside).sum() / union) if union else 0.0
 
     @torch.no_grad()
+    def blob_cover(self, rig: Rig, points: np.ndarray, inside: np.ndarray) -> float:
+        """How well the rig's blobs tile the shape: the cosine between the summed blob kernels
+        and the truth ``inside`` at ``points`` (object space), the voxel-weight regularizer's
+        measure (1 − L_vox) taken at these points. High when every part holds a blob of its size
+        and no blob lies outside the shape. Shapes: (Q, 3), (Q,) bool -> float in [0, 1]"""
+        self._check_rig(rig)
+        q = torch.as_tensor(rig.normalization.to_normalized(_finite_array(points, "query points", (-1, 3))),
+                            dtype=torch.float32, device=self.device)[None]
+        weights = self.model.blob_weight_sum(rig.blobs.to(self.device), q)[0].double().cpu().numpy()
+        truth = np.asarray(inside, np.float64)
+        norm = np.linalg.norm(weights) * np.linalg.norm(truth)
+        return float(weights @ truth / norm) if norm > 0 else 0.0
+
+    @torch.no_grad()
     def occupancy(self, rig: Rig, points: np.ndarray, pose: Pose | None = None,
                   decoded: dict | None = None) -> np.ndarray:
         """Occupancy probabilities at object-space points. Shapes: (Q, 3) -> (Q,)"""

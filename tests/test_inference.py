@@ -171,3 +171,18 @@ def test_mesh_inside_from_surface_samples_matches_the_shape():
     points, inside = rest_fit_points(sphere.vertices, sphere.faces, n=2000)
     assert points.min() >= -0.6 - 1e-9 and points.max() <= 0.6 + 1e-9
     assert abs(inside.mean() - (4 / 3 * np.pi * 0.125) / 1.2 ** 3) < 0.04  # the sphere's share of the box
+
+
+def test_blob_cover_is_high_where_the_blobs_sit_on_the_shape(rigger, toy_mesh):
+    """The blobs of a fitted rig tile its own shape better than the same shape moved aside,
+    or than its complement; the score is a cosine in [0, 1]."""
+    from canor_core.inference import mesh_inside, rest_fit_points
+
+    rig = rigger.rig(toy_mesh)
+    points, inside = rest_fit_points(toy_mesh.vertices, toy_mesh.faces, n=4000)
+    own = rigger.blob_cover(rig, points, inside)
+    shift = np.array([0.5 * np.ptp(toy_mesh.vertices[:, 0]), 0.0, 0.0])
+    moved = mesh_inside(toy_mesh.vertices + shift, toy_mesh.faces, points)
+    assert 0 <= rigger.blob_cover(rig, points, moved) < own - 0.1
+    assert 0 <= rigger.blob_cover(rig, points, ~inside) < own - 0.1
+    assert own <= 1 and rigger.blob_cover(rig, points, np.zeros(len(points), bool)) == 0.0
