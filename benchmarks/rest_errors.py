@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from canor_core import Rigger  # noqa: E402
 from canor_core.inference import Normalization  # noqa: E402
-from training.gauges import BOX_PAD, GAUGE_POINTS, _predicted_points, gauge_sequences, union_box_points  # noqa: E402
+from training.gauges import gauge_sequences, rest_points  # noqa: E402
 from training.procedural import CATEGORIES  # noqa: E402
 
 BANDS = (0.005, 0.01, 0.02, 0.04)  # normalized units
@@ -31,8 +31,7 @@ def rest_errors(rigger: Rigger, seq, seed: int = 0) -> dict:
     vertices = np.asarray(source.mesh.vertices)
     norm = Normalization.of_points(vertices)
     rig = rigger.rig(source.mesh, seed=seed)
-    pts = union_box_points(vertices, _predicted_points(rigger, rig, None), n=GAUGE_POINTS, seed=seed,
-                           pad=BOX_PAD * norm.extent)
+    pts = rest_points(rigger, rig, vertices, norm, seed=seed)
     pred, truth = rigger.occupancy(rig, pts) > 0.5, source.inside(pts)
     wrong = pred != truth
     surface = source.mesh.sample(1_000_000, seed=seed)  # about 0.001 apart: a floor well below the first band

@@ -66,6 +66,13 @@ class Normalization:
     def to_object(self, points: np.ndarray) -> np.ndarray:
         return np.asarray(points, np.float64) * self.extent + np.asarray(self.center)
 
+    def samples_to_normalized(self, samples: np.ndarray) -> np.ndarray:
+        """Surface samples (``surface_samples``): xyz normalized, further channels (unit
+        normals) kept, since the scale is uniform. Shapes: (N, P) -> (N, P) float64"""
+        out = np.array(samples, np.float64)
+        out[:, :3] = self.to_normalized(out[:, :3])
+        return out
+
 
 @dataclass
 class Pose:
@@ -367,7 +374,7 @@ class Rigger:
         """Encode a mesh or point cloud (object space) into a rig. Same input + seed: same rig."""
         samples = self._samples(shape, seed)  # validates the input
         norm = Normalization.of_points(np.asarray(_as_vertices_faces(shape)[0], np.float64))
-        points = self._normalized(samples, norm)
+        points = norm.samples_to_normalized(samples).astype(np.float32)
         enc = self.model.encode(torch.from_numpy(points)[None].to(self.device))
         rig = Rig(enc["blobs"].detach().to("cpu"), points, norm, self.model_id, seed)
         rig._features = enc["features"]
@@ -377,7 +384,7 @@ class Rigger:
     def pose_of(self, shape: ShapeInput, rig: Rig, seed: int = 0) -> Pose:
         """The pose of another shape of the rig's identity (e.g. a later frame), in object
         space, normalized like the rig so that motion is kept."""
-        points = self._normalized(self._samples(shape, seed), rig.normalization)
+        points = rig.normalization.samples_to_normalized(self._samples(shape, seed)).astype(np.float32)
         blobs = self.model.encode(torch.from_numpy(points)[None].to(self.device))["blobs"]
         b = blobs.to_numpy()
         return Pose(rig.normalization.to_object(b["x"][0]), b["r"][0])
@@ -385,13 +392,6 @@ class Rigger:
     def _samples(self, shape: ShapeInput, seed: int) -> np.ndarray:
         """The surface samples the model reads, object space. Shapes: -> (n_points, P)"""
         return surface_samples(shape, self.cfg.n_points, seed, normals=self.cfg.point_normals)
-
-    @staticmethod
-    def _normalized(samples: np.ndarray, norm: Normalization) -> np.ndarray:
-        """Shapes: (N, P) object space -> (N, P) float32 normalized (normals are unchanged: the scale is uniform)"""
-        out = samples.copy()
-        out[:, :3] = norm.to_normalized(samples[:, :3])
-        return out.astype(np.float32)
 
     def _check_rig(self, rig: Rig) -> None:
         if rig.model_id != self.model_id:
@@ -457,8 +457,7 @@ class Rigger:
         measure (1 − L_vox) taken at these points. High when every part holds a blob of its size
         and no blob lies outside the shape. Shapes: (Q, 3), (Q,) bool -> float in [0, 1]"""
         self._check_rig(rig)
-        q = torch.as_tensor(rig.normalization.to_normalized(_finite_array(points, "query points", (-1, 3))),
-                            dtype=torch.float32, device=self.device)[None]
+        q = self._queries(rig, points)[None]
         weights = self.model.blob_weight_sum(rig.blobs.to(self.device), q)[0].double().cpu().numpy()
         truth = np.asarray(inside, np.float64)
         norm = np.linalg.norm(weights) * np.linalg.norm(truth)
@@ -469,9 +468,12 @@ class Rigger:
                   decoded: dict | None = None) -> np.ndarray:
         """Occupancy probabilities at object-space points. Shapes: (Q, 3) -> (Q,)"""
         decoded = self.decode(rig, pose) if decoded is None else decoded
-        q = torch.as_tensor(rig.normalization.to_normalized(_finite_array(points, "query points", (-1, 3))),
-                            dtype=torch.float32, device=self.device)
-        return torch.sigmoid(self.field(decoded)(q)).cpu().numpy()
+        return torch.sigmoid(self.field(decoded)(self._queries(rig, points))).cpu().numpy()
+
+    def _queries(self, rig: Rig, points: np.ndarray) -> torch.Tensor:
+        """Object-space query points, checked, in the rig's normalized space. Shapes: (Q, 3) -> (Q, 3)"""
+        normalized = rig.normalization.to_normalized(_finite_array(points, "query points", (-1, 3)))
+        return torch.as_tensor(normalized, dtype=torch.float32, device=self.device)
 
     @torch.no_grad()
     def repose(self, rig: Rig, pose: Pose | None = None, resolution: int = 128,

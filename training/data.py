@@ -101,8 +101,8 @@ def preprocess_frame(mesh: trimesh.Trimesh, inside: Inside, norm: Normalization,
                      rng: np.random.Generator, uniform: np.ndarray) -> dict[str, np.ndarray]:
     """Sample pools of one frame. ``mesh`` gives the surface, ``inside`` the ground truth,
     ``uniform`` the sequence's uniform points (normalized space)."""
-    surf = surface_samples(mesh, spec.n_surface + spec.n_near, int(rng.integers(2**31)), normals=spec.normals)
-    surf[:, :3] = norm.to_normalized(surf[:, :3])
+    surf = norm.samples_to_normalized(surface_samples(mesh, spec.n_surface + spec.n_near, int(rng.integers(2**31)),
+                                                      normals=spec.normals))
     surface, seeds = surf[:spec.n_surface], surf[spec.n_surface:, :3]
     sigma = np.repeat(spec.near_sigmas, -(-spec.n_near // len(spec.near_sigmas)))[:spec.n_near, None]
     near = seeds + rng.normal(size=seeds.shape) * sigma

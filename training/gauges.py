@@ -56,6 +56,13 @@ def _predicted_points(rigger: Rigger, rig, pose, res: int = 24) -> np.ndarray:
     return lattice[rigger.occupancy(rig, lattice, pose) > 0.5]
 
 
+def rest_points(rigger: Rigger, rig, vertices: np.ndarray, norm: Normalization, n: int = GAUGE_POINTS,
+                seed: int = 0) -> np.ndarray:
+    """The points the rest reconstruction is measured at (object space): uniform in the union
+    of the shape's box and the decoded rest shape's, padded by ``BOX_PAD``. Shapes: -> (n, 3)"""
+    return union_box_points(vertices, _predicted_points(rigger, rig, None), n=n, seed=seed, pad=BOX_PAD * norm.extent)
+
+
 def gauge_sequences(category: str, identities: list[int], max_frames: int | None = 16,
                     mesh_res: int = 96) -> list[EvalSequence]:
     """The longest sequence of each identity (at most ``max_frames`` frames)."""
@@ -78,7 +85,7 @@ def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_poin
     rig = rigger.rig(source.mesh, seed=seed)
     src_v = np.asarray(source.mesh.vertices)
     pad = BOX_PAD * norm.extent  # BOX_PAD is in normalized units
-    pts = union_box_points(src_v, _predicted_points(rigger, rig, None), n=n_points, seed=seed, pad=pad)
+    pts = rest_points(rigger, rig, src_v, norm, n_points, seed)
     rest = volumetric_iou(rigger.occupancy(rig, pts) > 0.5, source.inside(pts))
     radii = rig.blobs.to_numpy()["s"][0].astype(np.float64).ravel()  # normalized units
     blob_info = {"radius_min": float(radii.min()), "radius_median": float(np.median(radii)),
