@@ -158,7 +158,7 @@ class SurfaceTracker:
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray | None, rest: Blobs, c: float = 1.0,
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
                  spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
-                 rest_tolerance: float | None = 0.04, reach_tolerance: float | None = None):
+                 rest_tolerance: float | None = 0.04):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
         # Vertices at one position (split normals, UV seams, loose pieces that touch: what glTF
@@ -179,9 +179,7 @@ class SurfaceTracker:
         self.smoothing, self.spread, self.motion_scale = smoothing, spread, motion_scale
         if rest_tolerance is not None and not rest_tolerance > 0:
             raise ValueError(f"rest_tolerance must be positive or None (no fading); got {rest_tolerance!r}")
-        if reach_tolerance is not None and not reach_tolerance > 0:
-            raise ValueError(f"reach_tolerance must be positive or None (no fading); got {reach_tolerance!r}")
-        self.rest_tolerance, self.reach_tolerance = rest_tolerance, reach_tolerance
+        self.rest_tolerance = rest_tolerance
         W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) welded points the decoder is asked at; None: all
@@ -220,12 +218,9 @@ class SurfaceTracker:
         full = np.where(known[:, 3:] > 1e-6, known[:, :3] / np.maximum(known[:, 3:], 1e-6), 0.0)
         return self._smooth(full, self.smoothing)
 
-    def _newton_step(self, field: Callable[[torch.Tensor], torch.Tensor],
-                     p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """One clamped Newton step of every point toward the logit-0 level set, and the
-        unclamped step's length (the distance to the level set it estimates).
-        Shapes: (V, 3) -> (V, 3), (V, 1)"""
-        steps, norms = [], []
+    def _newton_step(self, field: Callable[[torch.Tensor], torch.Tensor], p: torch.Tensor) -> torch.Tensor:
+        """One clamped Newton step of every point toward the logit-0 level set. Shapes: (V, 3) -> (V, 3)"""
+        steps = []
         for part in p.split(self.chunk):
             q = part.detach().clone().requires_grad_(True)
             with torch.enable_grad():
@@ -234,20 +229,14 @@ class SurfaceTracker:
             step = -(f.detach() / (g * g).sum(-1).clamp_min(1e-8))[:, None] * g  # (Q, 3)
             norm = step.norm(dim=-1, keepdim=True)
             steps.append(step * (self.max_step / norm.clamp_min(self.max_step)))
-            norms.append(norm)
-        return torch.cat(steps), torch.cat(norms)
+        return torch.cat(steps)
 
-    def _pull(self, field: Callable[[torch.Tensor], torch.Tensor],
-              start: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Newton iterations from ``start`` toward the level set: the displacement, and how
-        far the level set still was when the last step was clamped (0 where it was reached).
-        Shapes: (S, 3) -> (S, 3), (S, 1)"""
-        q, short = start, torch.zeros(len(start), 1)
+    def _pull(self, field: Callable[[torch.Tensor], torch.Tensor], start: torch.Tensor) -> torch.Tensor:
+        """Newton iterations from ``start`` toward the level set. Shapes: (S, 3) -> (S, 3) displacement"""
+        q = start
         for _ in range(self.iterations):
-            step, norm = self._newton_step(field, q)
-            q = q + step.to(q)
-            short = (norm - self.max_step).clamp(min=0.0)
-        return q - start, short
+            q = q + self._newton_step(field, q).to(q)
+        return q - start
 
     def _unfold(self, skinned: torch.Tensor, correction: torch.Tensor, passes: int = 6,
                 most: int = 256) -> torch.Tensor:
@@ -280,7 +269,7 @@ class SurfaceTracker:
         The correction is also faded out where the blobs moved a vertex by less than
         ``motion_scale`` (normalized units), so parts the pose leaves alone stay exact."""
         sub = self.points if self.queried is None else self.points[self.queried]
-        self.rest_pull = self._pull(field, sub)[0]  # (S, 3)
+        self.rest_pull = self._pull(field, sub)  # (S, 3)
 
     def __call__(self, posed: Blobs, field: Callable[[torch.Tensor], torch.Tensor] | None) -> np.ndarray:
         """The rest mesh in a pose: skinned, then (with a field) tracked onto its surface.
@@ -291,13 +280,7 @@ class SurfaceTracker:
         p = self.skin(posed)
         if field is not None and self.iterations > 0:
             start = p if self.queried is None else p[self.queried]
-            pull, short = self._pull(field, start)
-            if self.reach_tolerance is not None:
-                # Where the decoded surface lies beyond the pull's reach, the decoder and the
-                # blobs disagree by more than a correction (a part the decoder lost in this
-                # pose): the blobs are trusted there, fading from the reach to
-                # ``reach_tolerance`` beyond it.
-                pull = pull * (1.0 - short / self.reach_tolerance).clamp(min=0.0)
+            pull = self._pull(field, start)
             if self.rest_pull is not None:
                 w = self.weights if self.queried is None else self.weights[self.queried]
                 A = _blob_motions(self.rest, posed.detach().to("cpu"))[0][0]

@@ -83,31 +83,6 @@ def test_tracking_trusts_the_decoder_only_where_it_reproduced_the_rest_surface()
     assert (ungated[unsure] < 0.245).all()  # ungated, its rest error pulled them in, against the swelling
 
 
-def test_tracking_keeps_the_blobs_where_the_decoded_surface_is_out_of_reach():
-    """Where the decoded surface lies beyond what the pull can reach (the decoder lost or
-    swelled a part in this pose), the vertex keeps its skinned place; within reach it is
-    tracked as before. Without the gate the far half is dragged the pull's full reach."""
-    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.25)
-
-    def field(p):  # the surface 0.03 out for x < 0 (reachable in 2 steps of 0.02), 0.15 out for x > 0
-        return 20.0 * (torch.where(p[:, 0] > 0, 0.40, 0.28) - p.norm(dim=-1))
-
-    for bad in (0.0, -0.01):
-        with pytest.raises(ValueError, match="reach_tolerance"):
-            SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), reach_tolerance=bad)
-
-    def radii(reach_tolerance):
-        track = SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), iterations=2, max_step=0.02,
-                               smoothing=0, reach_tolerance=reach_tolerance)
-        return np.linalg.norm(track(one_blob(), field), axis=1)
-
-    near, far = sphere.vertices[:, 0] < -0.1, sphere.vertices[:, 0] > 0.1
-    gated, ungated = radii(0.02), radii(None)
-    assert np.allclose(gated[near], 0.28, atol=2e-3) and np.allclose(ungated[near], 0.28, atol=2e-3)
-    assert np.allclose(gated[far], 0.25, atol=1e-4)
-    assert np.allclose(ungated[far], 0.29, atol=2e-3)
-
-
 def test_fold_guard_falls_back_to_skinning_only_where_the_correction_folds():
     """A disk of a plane slid sideways (its rim folds) inside a correction off the plane
     (which folds nothing): the guard backs the correction off on the disk and its rim until no
