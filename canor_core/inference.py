@@ -22,7 +22,7 @@ import trimesh
 
 from .blobs import Blobs
 from .checkpoint import load_checkpoint
-from .deform import SurfaceTracker
+from .deform import SurfaceTracker, carry_points, skinning_weights
 from .errors import InputError
 from .geometry import point_winding_number
 from .meshing import extract_mesh
@@ -41,6 +41,12 @@ MIN_SCALE, MAX_SCALE = 0.05, 10.0
 # shape's centre is pulled back to that distance (per axis); the decoder sees ±0.75 only, so
 # farther is only a skinning target thrown away, never a shape.
 MAX_REACH = 3.0
+# The decoded shape's support (a deviation, normalized units): occupancy is faded out farther
+# than SUPPORT from the source surface carried to the pose by the blobs, at SUPPORT_SLOPE logits
+# per unit beyond it (−10 at 0.025 past it). A pose moves the surface with its blobs; what the
+# decoder puts farther than a tenth of the shape from every carried source point is a floater
+# (measured: the unseen Stag's decoded surfaces reached into the decoder cube's corner).
+SUPPORT, SUPPORT_SLOPE = 0.1, 400.0
 
 ShapeInput = trimesh.Trimesh | np.ndarray | tuple
 
@@ -352,22 +358,29 @@ class Rigger:
     """
 
     def __init__(self, model: CanorModel, metadata: dict | None = None, model_id: str = "unsaved",
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", support: float | None = SUPPORT):
+        """``support`` (normalized units): the decoded occupancy is faded out farther than
+        this from the source surface carried to the pose by the blobs (see ``SUPPORT``);
+        None: the decoder's field as it is."""
+        if support is not None and not support > 0:
+            raise ValueError(f"support must be positive or None (the decoder alone); got {support!r}")
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.metadata = metadata or {}
         self.model_id = model_id
         self.cfg = model.cfg
+        self.support = support
 
     @classmethod
-    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> Rigger:
+    def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu",
+             support: float | None = SUPPORT) -> Rigger:
         """Load a bundled model by name (``bundled_models()``) or a checkpoint file (CPU by
         default; 'cuda' or 'mps' when asked)."""
         path = resolve_model(path)
         device = resolve_device(device)
         model, metadata = load_checkpoint(path, device)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        return cls(model, metadata, model_id=digest, device=device)
+        return cls(model, metadata, model_id=digest, device=device, support=support)
 
     @torch.no_grad()
     def rig(self, shape: ShapeInput, seed: int = 0) -> Rig:
@@ -430,14 +443,26 @@ class Rigger:
 
     def _decode(self, rig: Rig, posed: Blobs) -> dict:
         points = torch.from_numpy(np.ascontiguousarray(rig.points, np.float32))[None].to(self.device)
-        return self.model.decode(posed, self.features(rig), source=(points, rig.blobs.to(self.device)))
+        rest = rig.blobs.to(self.device)
+        decoded = self.model.decode(posed, self.features(rig), source=(points, rest))
+        if self.support is not None:
+            local = decoded.get("local")
+            if local is not None:  # the local path carried them already
+                carried = local[0][..., :3]
+            else:
+                xyz = points[..., :3]
+                carried = carry_points(xyz, skinning_weights(xyz, rest, self.cfg.kernel_c), rest, posed)
+            decoded["support"] = carried[0]  # (N, 3)
+        return decoded
 
     @torch.no_grad()
     def decode(self, rig: Rig, pose: Pose | None = None) -> dict:
-        """The decoded pose (grid tokens, and the carried source points of a model with a
-        local path); reuse it for many occupancy queries (``occupancy``, ``field``).
+        """The decoded pose (grid tokens, the carried source points of a model with a local
+        path, and those that bound the field's support); reuse it for many occupancy queries
+        (``occupancy``, ``field``).
 
-        Shapes: -> {"tokens": (1, G, C), "local": None or ((1, N, P), (1, N, C)), ...}
+        Shapes: -> {"tokens": (1, G, C), "local": None or ((1, N, P), (1, N, C)),
+                    "support": (N, 3) when ``support`` is set, ...}
         """
         self._check_rig(rig)
         return self._decode(rig, self.posed_blobs(rig, pose))
@@ -525,11 +550,23 @@ class Rigger:
 
     def field(self, decoded: dict):
         """Occupancy logits of a decoded pose (``decode``) as a function of normalized points (Q, 3)."""
-        tokens, local = decoded["tokens"], decoded.get("local")
+        tokens, local, support = decoded["tokens"], decoded.get("local"), decoded.get("support")
 
         def logits(points: torch.Tensor) -> torch.Tensor:
-            return self.model.occupancy(tokens, points.to(self.device)[None], local=local)[0]
+            points = points.to(self.device)
+            out = self.model.occupancy(tokens, points[None], local=local)[0]
+            if support is not None and self.support is not None:
+                beyond = (nearest_distance(points, support) - self.support).clamp(min=0.0)
+                out = out - SUPPORT_SLOPE * beyond
+            return out
         return logits
+
+
+def nearest_distance(points: torch.Tensor, cloud: torch.Tensor, budget: int = 2 ** 22) -> torch.Tensor:
+    """Distance from each point to its nearest cloud point, in chunks of at most ``budget``
+    distances. Shapes: (Q, 3), (N, 3) -> (Q,)"""
+    chunk = max(256, budget // max(len(cloud), 1))
+    return torch.cat([torch.cdist(part, cloud).min(-1).values for part in points.split(chunk)])
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Rigger:

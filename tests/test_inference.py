@@ -33,6 +33,31 @@ def test_rig_and_repose_reproduce_the_fitted_shape(rigger, toy_mesh):
     assert iou_with_toy(rigger, rig) > 0.6
 
 
+def test_support_removes_a_floater_far_from_the_carried_surface(rigger, toy_mesh, monkeypatch):
+    """A lump the decoder puts far from every source point carried to the pose (the unseen
+    Stag's surfaces reached into the decoder cube's corner) is faded out; the shape itself,
+    near the carried surface, is the decoder's as it was."""
+    rig = rigger.rig(toy_mesh, seed=0)
+    plain = Rigger(rigger.model, model_id=rigger.model_id, support=None)
+    occupancy = rigger.model.occupancy
+    corner = torch.tensor([0.55, 0.55, 0.55])
+
+    def with_floater(tokens, queries, chunk=65536, local=None):
+        lump = 10.0 * (1.0 - (queries - corner).norm(dim=-1) / 0.12)  # a ball of radius 0.12
+        return torch.maximum(occupancy(tokens, queries, chunk, local), lump)
+
+    monkeypatch.setattr(rigger.model, "occupancy", with_floater)
+    near_corner = lambda mesh: (np.linalg.norm(rig.normalization.to_normalized(mesh.vertices) - corner.numpy(),
+                                               axis=1) < 0.15).sum()
+    assert near_corner(plain.repose(rig, resolution=48)) > 20
+    gated = rigger.repose(rig, resolution=48)
+    assert near_corner(gated) == 0 and len(gated.split(only_watertight=False)) == 1
+    pts = rig.normalization.to_object(rig.points[:500, :3])  # on the shape: the same occupancy
+    assert np.allclose(rigger.occupancy(rig, pts), plain.occupancy(rig, pts), atol=1e-6)
+    with pytest.raises(ValueError, match="support"):
+        Rigger(rigger.model, support=0.0)
+
+
 def test_blob_centers_sit_on_the_shape(rigger, toy_mesh):
     rig = rigger.rig(toy_mesh)
     centers = rig.rest_pose().location

@@ -202,6 +202,15 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
     return f"* Deviations from the paper: {'; '.join(out)}.\n" if out else ""
 
 
+def support_line(protocol: dict) -> str:
+    """The card's sentence on the decoded field's support (an inference deviation), if any."""
+    if protocol.get("support") is None:
+        return ""
+    return (f" The decoded shape is faded out farther than {protocol['support']} (normalized units) from the "
+            "source surface carried to the pose by the blobs (`Rigger.support`, a deviation: it removes "
+            "floaters; docs/experiments/2026-12-14-support.md).")
+
+
 def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict], result: dict, sanity: dict,
                train_minutes: float, hardware: str) -> None:
     cfg = meta["train_config"]
@@ -278,7 +287,7 @@ Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list)
 
 {markdown_table(result)}
 
-Protocol: {json.dumps(result['protocol'])}.
+Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}
 
 ## Blob sanity
 
