@@ -41,12 +41,14 @@ MIN_SCALE, MAX_SCALE = 0.05, 10.0
 # shape's centre is pulled back to that distance (per axis); the decoder sees ±0.75 only, so
 # farther is only a skinning target thrown away, never a shape.
 MAX_REACH = 3.0
-# The decoded shape's support (a deviation, normalized units): occupancy is faded out farther
-# than SUPPORT from the source surface carried to the pose by the blobs, at SUPPORT_SLOPE logits
-# per unit beyond it (−10 at 0.025 past it). A pose moves the surface with its blobs; what the
-# decoder puts farther than a tenth of the shape from every carried source point is a floater
-# (measured: the unseen Stag's decoded surfaces reached into the decoder cube's corner).
-SUPPORT, SUPPORT_SLOPE = 0.1, 400.0
+# The decoded shape's support (a deviation, normalized units): occupancy is faded out where a
+# point lies farther than SUPPORT from the source surface carried to the pose by the blobs and
+# outside the posed blobs (summed kernels below SUPPORT_KERNEL), at SUPPORT_SLOPE logits per unit
+# beyond it (−10 at 0.025 past it). A pose moves the surface with its blobs; what the decoder
+# puts farther than a tenth of the shape from every carried source point, where no blob is, is
+# a floater (measured: the unseen Stag's decoded surfaces reached into the decoder cube's
+# corner). The blob test keeps the inside of thick parts, far from every surface sample.
+SUPPORT, SUPPORT_KERNEL, SUPPORT_SLOPE = 0.1, 0.1, 400.0
 
 ShapeInput = trimesh.Trimesh | np.ndarray | tuple
 
@@ -360,8 +362,8 @@ class Rigger:
     def __init__(self, model: CanorModel, metadata: dict | None = None, model_id: str = "unsaved",
                  device: str | torch.device = "cpu", support: float | None = SUPPORT):
         """``support`` (normalized units): the decoded occupancy is faded out farther than
-        this from the source surface carried to the pose by the blobs (see ``SUPPORT``);
-        None: the decoder's field as it is."""
+        this from the source surface carried to the pose by the blobs, outside the posed blobs
+        (see ``SUPPORT``); None: the decoder's field as it is."""
         if support is not None and not support > 0:
             raise ValueError(f"support must be positive or None (the decoder alone); got {support!r}")
         self.device = resolve_device(device)
@@ -452,7 +454,7 @@ class Rigger:
             else:
                 xyz = points[..., :3]
                 carried = carry_points(xyz, skinning_weights(xyz, rest, self.cfg.kernel_c), rest, posed)
-            decoded["support"] = carried[0]  # (N, 3)
+            decoded["support"] = (carried[0], posed)  # (N, 3), the posed blobs
         return decoded
 
     @torch.no_grad()
@@ -462,7 +464,7 @@ class Rigger:
         (``occupancy``, ``field``).
 
         Shapes: -> {"tokens": (1, G, C), "local": None or ((1, N, P), (1, N, C)),
-                    "support": (N, 3) when ``support`` is set, ...}
+                    "support": ((N, 3), posed blobs) when ``support`` is set, ...}
         """
         self._check_rig(rig)
         return self._decode(rig, self.posed_blobs(rig, pose))
@@ -556,8 +558,10 @@ class Rigger:
             points = points.to(self.device)
             out = self.model.occupancy(tokens, points[None], local=local)[0]
             if support is not None and self.support is not None:
-                beyond = (nearest_distance(points, support) - self.support).clamp(min=0.0)
-                out = out - SUPPORT_SLOPE * beyond
+                carried, posed = support
+                beyond = (nearest_distance(points, carried) - self.support).clamp(min=0.0)
+                outside = (1.0 - self.model.blob_weight_sum(posed, points[None])[0] / SUPPORT_KERNEL).clamp(min=0.0)
+                out = out - SUPPORT_SLOPE * beyond * outside
             return out
         return logits
 

@@ -54,6 +54,16 @@ def test_support_removes_a_floater_far_from_the_carried_surface(rigger, toy_mesh
     assert near_corner(gated) == 0 and len(gated.split(only_watertight=False)) == 1
     pts = rig.normalization.to_object(rig.points[:500, :3])  # on the shape: the same occupancy
     assert np.allclose(rigger.occupancy(rig, pts), plain.occupancy(rig, pts), atol=1e-6)
+    # The rule itself, with the carried surface moved away: far from it, the field is kept
+    # inside the blobs (the inside of a part thicker than the support) and faded outside them.
+    decoded = rigger.decode(rig)
+    posed = decoded["support"][1]
+    decoded["support"] = (torch.tensor([[-0.7, -0.7, -0.7]]), posed)
+    centers, far = posed.x[0], torch.tensor([[0.6, 0.6, 0.6]])
+    assert (rigger.model.blob_weight_sum(posed, centers[None])[0] >= 0.1).all()
+    kept = rigger.field(decoded)(centers) - plain.field(decoded)(centers)
+    faded = rigger.field(decoded)(far) - plain.field(decoded)(far)
+    assert torch.allclose(kept, torch.zeros_like(kept)) and faded.item() < -100
     with pytest.raises(ValueError, match="support"):
         Rigger(rigger.model, support=0.0)
 
