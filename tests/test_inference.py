@@ -46,9 +46,11 @@ def test_support_removes_a_floater_far_from_the_carried_surface(rigger, toy_mesh
         lump = 10.0 * (1.0 - (queries - corner).norm(dim=-1) / 0.12)  # a ball of radius 0.12
         return torch.maximum(occupancy(tokens, queries, chunk, local), lump)
 
+    def near_corner(mesh) -> int:
+        return int((np.linalg.norm(rig.normalization.to_normalized(mesh.vertices) - corner.numpy(), axis=1)
+                    < 0.15).sum())
+
     monkeypatch.setattr(rigger.model, "occupancy", with_floater)
-    near_corner = lambda mesh: (np.linalg.norm(rig.normalization.to_normalized(mesh.vertices) - corner.numpy(),
-                                               axis=1) < 0.15).sum()
     assert near_corner(plain.repose(rig, resolution=48)) > 20
     gated = rigger.repose(rig, resolution=48)
     assert near_corner(gated) == 0 and len(gated.split(only_watertight=False)) == 1
