@@ -558,21 +558,24 @@ class Rigger:
             points = points.to(self.device)
             out = self.model.occupancy(tokens, points[None], local=local)[0]
             if support is not None and self.support is not None:
-                carried, posed = support
-                beyond = (nearest_distance(points, carried) - self.support).clamp(min=0.0)
-                outside = (1.0 - self.model.blob_weight_sum(posed, points[None])[0] / SUPPORT_KERNEL).clamp(min=0.0)
-                out = out - SUPPORT_SLOPE * beyond * outside
+                out = out - SUPPORT_SLOPE * self._beyond_support(points, *support)
             return out
         return logits
 
+    def _beyond_support(self, points: torch.Tensor, carried: torch.Tensor, posed: Blobs,
+                        budget: int = 2 ** 22) -> torch.Tensor:
+        """How far each point lies beyond the support (``SUPPORT``), times how far outside
+        the posed blobs it is (1 where their summed kernels are 0, 0 from ``SUPPORT_KERNEL``
+        on), in chunks of at most ``budget`` distances. Shapes: (Q, 3), (N, 3) -> (Q,)"""
+        chunk = max(256, budget // max(len(carried), posed.x.shape[1] * 16, 1))
+        out = []
+        for part in points.split(chunk):
+            beyond = (torch.cdist(part, carried).min(-1).values - self.support).clamp(min=0.0)
+            kernels = self.model.blob_weight_sum(posed, part[None])[0]
+            out.append(beyond * (1.0 - kernels / SUPPORT_KERNEL).clamp(min=0.0))
+        return torch.cat(out)
 
-def nearest_distance(points: torch.Tensor, cloud: torch.Tensor, budget: int = 2 ** 22) -> torch.Tensor:
-    """Distance from each point to its nearest cloud point, in chunks of at most ``budget``
-    distances. Shapes: (Q, 3), (N, 3) -> (Q,)"""
-    chunk = max(256, budget // max(len(cloud), 1))
-    return torch.cat([torch.cdist(part, cloud).min(-1).values for part in points.split(chunk)])
 
-
-def load(path: str | os.PathLike, device: str | torch.device = "cpu") -> Rigger:
+def load(path: str | os.PathLike, device: str | torch.device = "cpu", support: float | None = SUPPORT) -> Rigger:
     """Load a bundled model by name, or a checkpoint file, into a ``Rigger`` (see ``Rigger.load``)."""
-    return Rigger.load(path, device)
+    return Rigger.load(path, device, support=support)

@@ -207,8 +207,8 @@ def support_line(protocol: dict) -> str:
     if protocol.get("support") is None:
         return ""
     return (f" The decoded shape is faded out farther than {protocol['support']} (normalized units) from the "
-            "source surface carried to the pose by the blobs (`Rigger.support`, a deviation: it removes "
-            "floaters; docs/experiments/2026-12-14-support.md).")
+            "source surface carried to the pose by the blobs and outside the posed blobs (`Rigger.support`, a "
+            "deviation: it removes floaters; docs/experiments/2026-12-14-support.md).")
 
 
 def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict], result: dict, sanity: dict,
