@@ -176,11 +176,11 @@ def test_tracking_keeps_a_gltf_characters_split_vertices_together_and_folds_noth
     _, group = np.unique(verts, axis=0, return_inverse=True)
     group = group.ravel()
     assert len(verts) > 2 * (group.max() + 1)  # mostly split vertices
-    rigger = Rigger.load("animals")
+    rigger = Rigger.load("characters")
     rig = rigger.rig((verts, faces), seed=0)
-    # Ungated (the animal model barely knows a witch, so its confidence keeps the mesh nearly
-    # skinned): the correction is as large as the decoder makes it, a test of the welding. The
-    # add-on's default (gated) tracker must keep the copies together and fold nothing too.
+    # Ungated: the correction is as large as the decoder makes it, a test of the welding (the
+    # Witch is one of the characters model's held-out test characters). The add-on's default
+    # (gated) tracker must keep the copies together and fold nothing too.
     track = rigger.tracker(rig, verts, faces, rest_tolerance=None)
     default = rigger.tracker(rig, verts, faces)
     skin = rigger.tracker(rig, verts, faces, iterations=0)
