@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from canor_core import Blobs, CanorModel
@@ -160,3 +161,30 @@ def test_cover_term_is_off_by_default_and_needs_the_radius():
     assert torch.isclose(matched["loss"], paper["loss"])
     spread = dict(outputs, query_weights=torch.tensor([[1.0, 1.0, 0.8, 0.8]]))  # a kernel too wide
     assert canor_loss(spread, occupancy, grid_occupancy, 0.1, lambda_cover=0.5)["loss"] > paper["loss"] + 0.05
+
+
+def test_reach_term_is_off_by_default_and_draws_a_blob_to_an_unheld_part():
+    """L_reach is the mean surface-to-nearest-centre distance: zero when every sample is a
+    centre; with two parts and both centres on the big one, its gradient moves only the centre
+    nearest the thin part, towards it."""
+    from training.losses import canor_loss, surface_reach_loss
+    body = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.2, 0, 0], [0.3, 0, 0]])
+    leg = torch.tensor([[1.0, 0, 0]])
+    surface = torch.cat([body, leg])[None]  # (1, 5, 3)
+    assert torch.isclose(surface_reach_loss(surface, surface), torch.tensor(0.0))
+    centres = torch.tensor([[[0.05, 0, 0], [0.25, 0, 0]]], requires_grad=True)
+    reach = surface_reach_loss(surface, centres)
+    assert torch.isclose(reach, torch.tensor((0.05 * 4 + 0.75) / 5))
+    reach.backward()
+    assert centres.grad[0, 1, 0] < 0 and centres.grad[0, 0].abs().sum() < centres.grad[0, 1].abs().sum()
+
+    occupancy, grid_occupancy = torch.ones(1, 4), torch.ones(1, 8)
+    outputs = {"logits": torch.zeros(1, 4), "grid_weights": torch.ones(1, 8),
+               "blobs": Blobs(x=centres.detach(), r=torch.tensor([[[1.0, 0, 0, 0]] * 2]), s=torch.ones(1, 2, 1),
+                              o=torch.ones(1, 2), f=torch.zeros(1, 2, 4))}
+    paper = canor_loss(outputs, occupancy, grid_occupancy, 0.1)
+    assert "reach" not in paper
+    with_reach = canor_loss(outputs, occupancy, grid_occupancy, 0.1, lambda_reach=2.0, surface=surface)
+    assert torch.isclose(with_reach["loss"], paper["loss"] + 2.0 * reach.detach())
+    with pytest.raises(ValueError, match="surface"):
+        canor_loss(outputs, occupancy, grid_occupancy, 0.1, lambda_reach=2.0)

@@ -206,3 +206,11 @@ def test_blob_sanity_on_skinned_identities_counts_each_bone_where_the_skin_has_i
     agree = out["part_agreement"]
     assert agree["of"] == "test sources" and agree["identities"] == 2
     assert agree["parts"][0] == "arm" and agree["per_blob"] == [1.0, 0.5]
+
+
+def test_the_card_names_each_loss_deviation_only_when_it_is_on():
+    from training.ship import deviations
+    assert deviations({}, {}) == ""
+    line = deviations({}, {"lambda_cover": 0.5, "lambda_reach": 1.0})
+    assert "`lambda_cover` = 0.5" in line and "`lambda_reach` = 1.0" in line
+    assert "lambda_reach" not in deviations({}, {"lambda_cover": 0.5, "lambda_reach": 0.0})

@@ -21,14 +21,29 @@ def voxel_weight_loss(grid_weights: torch.Tensor, grid_occupancy: torch.Tensor) 
     return (1.0 - F.cosine_similarity(grid_weights, grid_occupancy, dim=-1, eps=1e-8)).mean()
 
 
+def surface_reach_loss(surface: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """L_reach: the mean distance from each surface sample to its nearest blob centre.
+
+    A k-medians objective over the surface: it is lowest when the centres spread over the
+    surface by area, so a thin part (a leg, an arm) draws a blob of its own, where the
+    volume-weighted terms (L_recon, L_vox, L_cover) let a few large blobs cover it from the
+    body. Shapes: surface (B, N, 3), centres (B, K, 3) -> ()
+    """
+    return torch.cdist(surface, centres).min(-1).values.mean()
+
+
 def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Tensor,
-               lambda_vox: float, lambda_cover: float = 0.0) -> dict[str, torch.Tensor]:
+               lambda_vox: float, lambda_cover: float = 0.0, lambda_reach: float = 0.0,
+               surface: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """L = L_recon + λ_vox · L_vox (+ λ_cover · L_cover), with the terms for logging.
 
     L_cover (a deviation, off at 0) is L_vox's cosine taken at the training queries instead of
     the 8³ grid cells: a grid cell is wider than a leg, so at the cells the blob kernels are
     free to be any size; at near-surface queries a kernel wider than its part puts weight
     outside the shape, so the term needs the right radius and centre for each part.
+
+    L_reach (a deviation, off at 0; ``surface_reach_loss``) needs ``surface``, the target
+    frame's surface samples (B, N, 3), whose pose the blobs of ``outputs`` carry.
     """
     recon = reconstruction_loss(outputs["logits"], occupancy)
     vox = voxel_weight_loss(outputs["grid_weights"], grid_occupancy)
@@ -38,4 +53,10 @@ def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Ten
         cover = voxel_weight_loss(outputs["query_weights"], occupancy)
         loss = loss + lambda_cover * cover
         terms["cover"] = cover
+    if lambda_reach:
+        if surface is None:
+            raise ValueError("lambda_reach needs the target's surface samples")
+        reach = surface_reach_loss(surface, outputs["blobs"].x)
+        loss = loss + lambda_reach * reach
+        terms["reach"] = reach
     return {"loss": loss, **terms}

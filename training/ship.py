@@ -199,6 +199,10 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
                    f"{train_config['lambda_cover']}: the blob kernels must match the occupancy near the surface, "
                    "which makes the radii train and puts a blob on every part; "
                    "ablation in docs/experiments/2026-12-14-cover-term.md)")
+    if (train_config or {}).get("lambda_reach"):
+        out.append(f"a surface-reach term (`lambda_reach` = {train_config['lambda_reach']}: the mean distance from "
+                   "the surface samples to the nearest blob centre, so that thin parts draw blobs of their own; "
+                   "ablation in docs/experiments/2026-12-14-reach-term.md)")
     return f"* Deviations from the paper: {'; '.join(out)}.\n" if out else ""
 
 

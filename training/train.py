@@ -64,6 +64,9 @@ class TrainConfig:
     # λ of L_vox taken at the training queries (a deviation; 0 = the paper's loss): see
     # training.losses.canor_loss.
     lambda_cover: float = 0.0
+    # λ of L_reach, the mean distance from the target's surface samples to the nearest blob
+    # centre (a deviation; 0 = off): see training.losses.surface_reach_loss.
+    lambda_reach: float = 0.0
     # α_ns schedule: ns_values[0] until ns_breaks[0]·steps, linear to ns_values[1] at
     # ns_breaks[1]·steps, then ns_values[2] (paper: 0 until 200k, 0.5 at 250k, 0.8, of 300k).
     ns_breaks: tuple[float, float] = (0.667, 0.833)
@@ -343,7 +346,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             outputs = net(batch["source"], batch["target"], batch["queries"])
         outputs = {k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in outputs.items()}
         terms = canor_loss(outputs, batch["occupancy"], batch["grid_occupancy"], cfg.lambda_vox,
-                           cfg.lambda_cover)
+                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3])
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -360,7 +363,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             mean = {k: float(np.mean([x[k] for x in losses])) for k in losses[0]}
             eta = (cfg.steps - step) / max(rate, 1e-9)
             say(f"[train] step {step}/{cfg.steps} loss {mean['loss']:.4f} (recon {mean['recon']:.4f}, "
-                f"vox {mean['vox']:.4f}" + (f", cover {mean['cover']:.4f}" if "cover" in mean else "")
+                f"vox {mean['vox']:.4f}" + "".join(f", {k} {mean[k]:.4f}" for k in ("cover", "reach") if k in mean)
                 + f") α_ns {alpha_ns(step - 1, cfg):.2f} lr {lr:.2e} "
                 f"{rate:.2f} it/s ETA {eta / 60:.1f} min")
             history.append({"step": step, "wall_s": round(dt, 3), **{k: round(v, 6) for k, v in mean.items()}})
