@@ -72,6 +72,22 @@ class Blobs:
                              f"and {tuple(identity_of.x.shape[:2])}")
         return cls(**pose_of.pose(), **identity_of.identity())
 
+    @classmethod
+    def mean(cls, sets: list[Blobs]) -> Blobs:
+        """The mean of blob sets of the same shapes (e.g. one shape encoded from several draws
+        of its surface samples): centres, opacities and features averaged, radii by their
+        geometric mean, rotations by the normalized mean of their quaternions, each turned to
+        the hemisphere of the first set's (q and -q are one rotation)."""
+        if not sets:
+            raise ValueError("the mean of no blob sets")
+        if len(sets) == 1:
+            return sets[0]
+        stack = {f.name: torch.stack([getattr(b, f.name) for b in sets]) for f in fields(cls)}  # (D, B, K, ...)
+        r = stack["r"]
+        r = torch.where((r * r[:1]).sum(-1, keepdim=True) < 0, -r, r).mean(0)
+        return cls(x=stack["x"].mean(0), r=r / r.norm(dim=-1, keepdim=True).clamp(min=1e-12),
+                   s=stack["s"].log().mean(0).exp(), o=stack["o"].mean(0), f=stack["f"].mean(0))
+
     def with_pose(self, x: torch.Tensor, r: torch.Tensor) -> Blobs:
         return Blobs(x=x, r=r, **self.identity())
 

@@ -49,6 +49,12 @@ MAX_REACH = 3.0
 # a floater (measured: the unseen Stag's decoded surfaces reached into the decoder cube's
 # corner). The blob test keeps the inside of thick parts, far from every surface sample.
 SUPPORT, SUPPORT_KERNEL, SUPPORT_SLOPE = 0.1, 0.1, 400.0
+# A rig's blobs, and a pose read from a shape, are the mean (``Blobs.mean``) of the blobs encoded
+# from this many independent draws of the model's surface samples (seeds seed, seed + 1, ...):
+# one draw's blobs carry its sampling noise into every pose, which blurs both the decoded mesh and
+# blob skinning (docs/experiments/2026-12-14-blob-draws.md). The decoder reads the first draw's
+# samples and features, the density it was trained on.
+BLOB_DRAWS = 4
 
 ShapeInput = trimesh.Trimesh | np.ndarray | tuple
 
@@ -360,12 +366,17 @@ class Rigger:
     """
 
     def __init__(self, model: CanorModel, metadata: dict | None = None, model_id: str = "unsaved",
-                 device: str | torch.device = "cpu", support: float | None = SUPPORT):
+                 device: str | torch.device = "cpu", support: float | None = SUPPORT, draws: int = BLOB_DRAWS):
         """``support`` (normalized units): the decoded occupancy is faded out farther than
         this from the source surface carried to the pose by the blobs, outside the posed blobs
-        (see ``SUPPORT``); None: the decoder's field as it is."""
+        (see ``SUPPORT``); None: the decoder's field as it is. ``draws``: how many draws of
+        surface samples a rig's blobs and a read pose average (see ``BLOB_DRAWS``; 1: one draw,
+        the paper's inference)."""
         if support is not None and not support > 0:
             raise ValueError(f"support must be positive or None (the decoder alone); got {support!r}")
+        if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+            raise ValueError(f"draws must be a positive integer; got {draws!r}")
+        self.draws = draws
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.metadata = metadata or {}
@@ -375,34 +386,46 @@ class Rigger:
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu",
-             support: float | None = SUPPORT) -> Rigger:
+             support: float | None = SUPPORT, draws: int = BLOB_DRAWS) -> Rigger:
         """Load a bundled model by name (``bundled_models()``) or a checkpoint file (CPU by
         default; 'cuda' or 'mps' when asked)."""
         path = resolve_model(path)
         device = resolve_device(device)
         model, metadata = load_checkpoint(path, device)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        return cls(model, metadata, model_id=digest, device=device, support=support)
+        return cls(model, metadata, model_id=digest, device=device, support=support, draws=draws)
 
     @torch.no_grad()
     def rig(self, shape: ShapeInput, seed: int = 0) -> Rig:
         """Encode a mesh or point cloud (object space) into a rig. Same input + seed: same rig."""
         samples = self._samples(shape, seed)  # validates the input
         norm = Normalization.of_points(np.asarray(_as_vertices_faces(shape)[0], np.float64))
-        points = norm.samples_to_normalized(samples).astype(np.float32)
-        enc = self.model.encode(torch.from_numpy(points)[None].to(self.device))
-        rig = Rig(enc["blobs"].detach().to("cpu"), points, norm, self.model_id, seed)
-        rig._features = enc["features"]
+        blobs, points, features = self._encode(shape, norm, seed, samples)
+        rig = Rig(blobs.detach().to("cpu"), points, norm, self.model_id, seed)
+        rig._features = features
         return rig
 
     @torch.no_grad()
     def pose_of(self, shape: ShapeInput, rig: Rig, seed: int = 0) -> Pose:
         """The pose of another shape of the rig's identity (e.g. a later frame), in object
         space, normalized like the rig so that motion is kept."""
-        points = rig.normalization.samples_to_normalized(self._samples(shape, seed)).astype(np.float32)
-        blobs = self.model.encode(torch.from_numpy(points)[None].to(self.device))["blobs"]
-        b = blobs.to_numpy()
+        b = self._encode(shape, rig.normalization, seed)[0].to_numpy()
         return Pose(rig.normalization.to_object(b["x"][0]), b["r"][0])
+
+    def _encode(self, shape: ShapeInput, norm: Normalization, seed: int,
+                first: np.ndarray | None = None) -> tuple[Blobs, np.ndarray, torch.Tensor]:
+        """The mean blobs of ``draws`` draws of surface samples (seeds seed, seed + 1, ...; ``first``:
+        the first draw's, if sampled already), with the first draw's normalized samples and
+        point features. Shapes: -> Blobs (1, K), (n_points, P), (1, n_points, C)"""
+        sets = []
+        for i in range(self.draws):
+            samples = first if i == 0 and first is not None else self._samples(shape, seed + i)
+            points = norm.samples_to_normalized(samples).astype(np.float32)
+            enc = self.model.encode(torch.from_numpy(points)[None].to(self.device))
+            if i == 0:
+                points0, features0 = points, enc["features"]
+            sets.append(enc["blobs"])
+        return Blobs.mean(sets), points0, features0
 
     def _samples(self, shape: ShapeInput, seed: int) -> np.ndarray:
         """The surface samples the model reads, object space. Shapes: -> (n_points, P)"""
@@ -576,6 +599,7 @@ class Rigger:
         return torch.cat(out)
 
 
-def load(path: str | os.PathLike, device: str | torch.device = "cpu", support: float | None = SUPPORT) -> Rigger:
+def load(path: str | os.PathLike, device: str | torch.device = "cpu", support: float | None = SUPPORT,
+         draws: int = BLOB_DRAWS) -> Rigger:
     """Load a bundled model by name, or a checkpoint file, into a ``Rigger`` (see ``Rigger.load``)."""
-    return Rigger.load(path, device, support=support)
+    return Rigger.load(path, device, support=support, draws=draws)

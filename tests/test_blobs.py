@@ -51,3 +51,17 @@ def test_indexing_keeps_the_batch_dimension():
     a = make(B=3)
     assert a[1].x.shape == (1, 3, 3)
     assert torch.equal(a[-1].f, a.f[2:])
+
+
+def test_mean_of_blob_sets_averages_each_field_in_its_own_way():
+    a, b = make(seed=1), make(seed=2)
+    flipped = Blobs(x=a.x, r=-a.r, s=a.s, o=a.o, f=a.f)  # -q is the same rotation as q
+    same = Blobs.mean([a, flipped])
+    assert torch.allclose(same.r, a.r, atol=1e-6) and torch.allclose(same.x, a.x)
+    m = Blobs.mean([a, b])
+    assert torch.allclose(m.x, (a.x + b.x) / 2) and torch.allclose(m.o, (a.o + b.o) / 2)
+    assert torch.allclose(m.f, (a.f + b.f) / 2) and torch.allclose(m.s, (a.s * b.s).sqrt())
+    assert torch.allclose(m.r.norm(dim=-1), torch.ones(2, 3))
+    assert Blobs.mean([a]) is a
+    with pytest.raises(ValueError):
+        Blobs.mean([])

@@ -86,6 +86,27 @@ def test_same_input_and_seed_give_the_same_rig_and_mesh(rigger, toy_mesh):
     assert not np.array_equal(rigger.rig(toy_mesh, seed=4).points, a.points)
 
 
+def test_averaged_draws_steady_the_blobs_across_seeds(rigger, toy_mesh):
+    """A rig's blobs are the mean of ``draws`` draws of surface samples: with one draw they are
+    the encoding of the rig's own samples, and the mean of four moves less from seed to seed."""
+    one = Rigger(rigger.model, model_id=rigger.model_id, draws=1)
+    rig = one.rig(toy_mesh, seed=0)
+    points = torch.from_numpy(rig.points)[None]
+    assert torch.allclose(rig.blobs.x, rigger.model.encode(points)["blobs"].x, atol=1e-6)
+    four = rigger.rig(toy_mesh, seed=0)
+    assert rigger.draws == 4 and np.array_equal(four.points, rig.points)
+    assert not torch.allclose(four.blobs.x, rig.blobs.x)
+
+    def spread(r):
+        x = torch.stack([r.rig(toy_mesh, seed=s).blobs.x[0] for s in range(0, 40, 4)])  # (10, K, 3)
+        return float((x - x.mean(0)).norm(dim=-1).mean())
+    assert spread(rigger) < 0.75 * spread(one)
+    pose = rigger.pose_of(toy_mesh, four, seed=0)  # the same draws: the rest pose exactly
+    assert np.allclose(pose.location, four.rest_pose().location, atol=1e-5)
+    with pytest.raises(ValueError, match="draws"):
+        Rigger(rigger.model, draws=0)
+
+
 def test_rig_survives_a_json_round_trip(rigger, toy_mesh):
     rig = rigger.rig(toy_mesh)
     again = Rig.from_dict(json.loads(json.dumps(rig.to_dict())))

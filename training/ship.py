@@ -215,6 +215,15 @@ def support_line(protocol: dict) -> str:
             "deviation: it removes floaters; docs/experiments/2026-12-14-support.md).")
 
 
+def draws_line(protocol: dict) -> str:
+    """The card's sentence on averaged blobs (an inference deviation), if the protocol used them."""
+    draws = protocol.get("blob_draws", 1)
+    if draws == 1:
+        return ""
+    return (f" Rig and target blobs are the mean of {draws} draws of surface samples (`Rigger.draws`, a "
+            "deviation: one draw's sampling noise moves every blob; docs/experiments/2026-12-14-blob-draws.md).")
+
+
 def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict], result: dict, sanity: dict,
                train_minutes: float, hardware: str) -> None:
     cfg = meta["train_config"]
@@ -291,7 +300,7 @@ Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list)
 
 {markdown_table(result)}
 
-Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}
+Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}{draws_line(result['protocol'])}
 
 ## Blob sanity
 
