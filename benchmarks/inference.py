@@ -76,7 +76,12 @@ def main(argv=None) -> int:
         rigger.model.encode(points)  # warm-up
         t_enc, _ = timed(lambda: rigger.model.encode(points), args.repeats)
         t_dec, _ = timed(lambda: rigger.decode(rig), args.repeats)
+        one = Rigger(rigger.model, model_id=rigger.model_id, support=rigger.support, draws=1)
+        t_rig1, _ = timed(lambda: one.rig(mesh), args.repeats)
+        t_rig, _ = timed(lambda: rigger.rig(mesh), args.repeats)
     print(f"encode {cfg.n_points} points: {t_enc * 1000:.1f} ms")
+    print(f"rig the mesh (surface sampling + encoder): {t_rig1 * 1000:.1f} ms with 1 draw, "
+          f"{t_rig * 1000:.1f} ms with {rigger.draws} (Rigger.draws)")
     print(f"decode blobs -> grid tokens: {t_dec * 1000:.1f} ms  (peak RSS {peak_rss_mb():.0f} MB)\n")
 
     bound = cfg.half_extent
