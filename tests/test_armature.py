@@ -76,6 +76,8 @@ from canor_core import save_checkpoint  # noqa: E402
 
 @pytest.fixture(scope="module", autouse=True)
 def addon():
+    if hasattr(bpy.types.Object, "canor"):  # left registered by another test module (demo.main)
+        canor_blender.unregister()
     canor_blender.register()
     yield
     canor_blender.unregister()

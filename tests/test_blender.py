@@ -22,6 +22,8 @@ def checkpoint(fitted, tmp_path_factory):
 
 @pytest.fixture(scope="module", autouse=True)
 def addon():
+    if hasattr(bpy.types.Object, "canor"):  # left registered by another test module (demo.main)
+        canor_blender.unregister()
     canor_blender.register()
     yield
     canor_blender.unregister()
