@@ -417,15 +417,11 @@ class Rigger:
         """The mean blobs of ``draws`` draws of surface samples (seeds seed, seed + 1, ...; ``first``:
         the first draw's, if sampled already), with the first draw's normalized samples and
         point features. Shapes: -> Blobs (1, K), (n_points, P), (1, n_points, C)"""
-        sets = []
-        for i in range(self.draws):
-            samples = first if i == 0 and first is not None else self._samples(shape, seed + i)
-            points = norm.samples_to_normalized(samples).astype(np.float32)
-            enc = self.model.encode(torch.from_numpy(points)[None].to(self.device))
-            if i == 0:
-                points0, features0 = points, enc["features"]
-            sets.append(enc["blobs"])
-        return Blobs.mean(sets), points0, features0
+        draws = [first if i == 0 and first is not None else self._samples(shape, seed + i)
+                 for i in range(self.draws)]
+        points = [norm.samples_to_normalized(samples).astype(np.float32) for samples in draws]
+        encoded = [self.model.encode(torch.from_numpy(p)[None].to(self.device)) for p in points]
+        return Blobs.mean([e["blobs"] for e in encoded]), points[0], encoded[0]["features"]
 
     def _samples(self, shape: ShapeInput, seed: int) -> np.ndarray:
         """The surface samples the model reads, object space. Shapes: -> (n_points, P)"""
