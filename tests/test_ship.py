@@ -26,7 +26,8 @@ def shipped(tmp_path_factory):
 def test_ship_publishes_a_checkpoint_with_a_card_that_matches_its_weights(shipped):
     card = (shipped / "toy.md").read_text()
     numbers = json.loads((shipped / "toy.json").read_text())
-    assert "python -m training.ship toy --preset test" in card
+    assert "python -m training.ship toy --preset test --max-targets 2" in card
+    assert "--models-dir" not in card  # where the card was written is not how the model was made
     assert markdown_table(numbers["evaluation"]) in card  # the table is the evaluation's, not typed
     assert "| run | step (all runs) | wall (min, all runs) | val IoU | source unchanged |" in card
     op = numbers["blob_sanity"]["opacity"]

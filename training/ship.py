@@ -392,6 +392,22 @@ def reevaluate(models_dir: Path, name: str, n_sequences: int = 2, log=print) -> 
     return {k: card["evaluation"]["sequences"][k] for k in fresh}, fresh
 
 
+def recorded_args(argv: list[str]) -> list[str]:
+    """The arguments a card records as how its model was made: all but where the card was written
+    (``--models-dir``) and ``--reuse-evaluation``. A candidate shipped into another models folder
+    is published by copying its four files into ``canor_core/models``; its card then reads the same
+    as one shipped there directly."""
+    kept, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--models-dir":
+            skip = True
+        elif a != "--reuse-evaluation" and not a.startswith("--models-dir="):
+            kept.append(a)
+    return kept
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -411,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    command = "python -m training.ship " + shlex.join(a for a in argv if a != "--reuse-evaluation")  # as made
+    command = "python -m training.ship " + shlex.join(recorded_args(argv))  # as made
     try:
         ship(args.name, cfg, command, Path(args.models_dir), args.max_targets, args.resolution,
              reuse_evaluation=args.reuse_evaluation)
