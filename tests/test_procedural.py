@@ -108,3 +108,56 @@ def test_parts_carry_the_shape_with_them(name, t):
     inside_unmoved = (sdf_t(torch.from_numpy(p)).numpy() < 0).mean()
     assert len(p) > 500 and inside_carried > 0.96 and inside_carried - inside_unmoved > 0.1, (
         inside_carried, inside_unmoved)
+
+
+def _sphere_samples(r: float = 0.3, n: int = 2000, res: int = 8, h: float = 0.75):
+    """One frame of a sphere of radius r, its pools exact (normals, occupancies, grid fractions)."""
+    from canor_core.geometry import grid_cell_samples
+    from training.data import SequenceSamples
+
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    uniform = rng.uniform(-h, h, (n, 3))
+    near = r * u + rng.normal(size=(n, 3)) * 0.02
+    cells = grid_cell_samples(res, h, 6, dtype=torch.float64).numpy()
+    grid = (np.linalg.norm(cells, axis=-1) < r).mean(1)
+    seq = SequenceSamples(name="sphere", surface=np.concatenate([r * u, u], 1)[None].astype(np.float32),
+                          uniform=uniform[None], uniform_occ=(np.linalg.norm(uniform, axis=1) < r)[None] * 1.0,
+                          near=near[None], near_occ=(np.linalg.norm(near, axis=1) < r)[None] * 1.0,
+                          grid_occ=grid[None], center=np.zeros(3), extent=1.0)
+    return seq, cells
+
+
+def test_stretch_makes_a_new_identity_whose_samples_agree_with_each_other():
+    """A stretched pair is the ellipsoid a ⊙ sphere: its surface points lie on it with its normals,
+    its queries keep their inside/outside, its grid fractions are the ellipsoid's, and its
+    longest side is the source's (inference normalizes it)."""
+    from training.data import PairSampler, stretch_factors, stretch_grid
+
+    r = 0.3
+    seq, cells = _sphere_samples(r)
+    batch = PairSampler([seq], n_points=256, n_queries=400, seed=3, stretch=0.3).batch(4, alpha_ns=0.5)
+    for i in range(4):
+        src = batch["source"][i].double().numpy()
+        b = np.linalg.lstsq(src[:, :3] ** 2, np.full(len(src), r * r), rcond=None)[0]  # 1 / a² per axis
+        a = 1 / np.sqrt(b)
+        assert np.allclose((src[:, :3] ** 2) @ b, r * r, atol=1e-5)  # on one ellipsoid
+        assert not np.allclose(a, a[0], atol=0.02)  # stretched, not just scaled
+        assert np.isclose(np.ptp(src[:, :3], 0).max(), 2 * r, atol=0.01)  # the longest side kept
+        normal = src[:, :3] * b
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        assert np.all(np.einsum("ij,ij->i", normal, src[:, 3:]) > 0.9999)  # the ellipsoid's normals
+        tgt = batch["target"][i].double().numpy()
+        assert np.allclose((tgt[:, :3] ** 2) @ b, r * r, atol=1e-5)  # the target is the same identity
+        q = batch["queries"][i].double().numpy()
+        assert np.array_equal(batch["occupancy"][i].numpy() > 0.5, (q ** 2) @ b < r * r)
+        exact = (((cells ** 2) @ b) < r * r).mean(1)
+        got = batch["grid_occupancy"][i].numpy()
+        cos = [x @ exact / np.linalg.norm(x) / np.linalg.norm(exact) for x in (got, seq.grid_occ[0])]
+        assert cos[0] > 0.97 and cos[0] > cos[1]  # in L_vox's own measure, closer than the sphere's grid
+    with pytest.raises(ValueError, match="stretch"):
+        PairSampler([seq], n_points=256, n_queries=400, stretch=1.5)
+    # No stretch: the factors are one, the grid as it was.
+    a = stretch_factors(seq.surface[0, :, :3], 0.0, np.random.default_rng(0))
+    assert np.allclose(a, 1) and np.allclose(stretch_grid(seq.grid_occ[0], a, 8, 0.75), seq.grid_occ[0])

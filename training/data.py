@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
+from scipy.ndimage import map_coordinates
 
-from canor_core.geometry import grid_cell_samples
+from canor_core.geometry import grid_cell_samples, grid_points
 from canor_core.inference import Normalization, surface_samples
 from canor_core.meshing import coarse_to_fine_lattice, lattice_to_mesh
 
@@ -231,7 +232,15 @@ class PairSampler:
     uniform pool (the paper's near-surface sampling ratio, scheduled by the trainer).
     """
 
-    def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0):
+    def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0,
+                 stretch: float = 0.0, grid: tuple[int, float] = (8, 0.75)):
+        """``stretch`` > 0: each pair is stretched along x, y and z by factors drawn from
+        [1 - stretch, 1 + stretch] (source and target alike: one new identity in two poses), then
+        scaled so that the source's longest side is kept, as inference normalizes it
+        (see ``stretch_factors``). ``grid``: the voxel grid's resolution and half-extent, whose
+        occupancy fractions are resampled under the stretch."""
+        if not 0.0 <= stretch < 1.0:
+            raise ValueError(f"stretch must be in [0, 1); got {stretch!r}")
         if not sequences:
             raise ValueError("no sequences to sample from")
         pools = min(min(s.surface.shape[1], s.uniform.shape[1], s.near.shape[1]) for s in sequences)
@@ -243,6 +252,7 @@ class PairSampler:
         weights = np.array([s.n_frames for s in self.sequences], dtype=np.float64)
         self.weights = weights / weights.sum()
         self.rng = np.random.default_rng(seed)
+        self.stretch, self.grid = stretch, grid
 
     def state(self) -> dict:
         return self.rng.bit_generator.state
@@ -264,7 +274,44 @@ class PairSampler:
             out["queries"].append(np.concatenate([seq.uniform[m2, iu], seq.near[m2, inn]]))
             out["occupancy"].append(np.concatenate([seq.uniform_occ[m2, iu], seq.near_occ[m2, inn]]))
             out["grid_occupancy"].append(seq.grid_occ[m2])
+            if self.stretch:
+                a = stretch_factors(out["source"][-1][:, :3], self.stretch, rng)
+                for key in ("source", "target"):
+                    out[key][-1] = stretch_samples(out[key][-1], a)
+                out["queries"][-1] = out["queries"][-1] * a
+                out["grid_occupancy"][-1] = stretch_grid(out["grid_occupancy"][-1], a, *self.grid)
         return {k: torch.from_numpy(np.stack(v).astype(np.float32)) for k, v in out.items()}
+
+
+def stretch_factors(source: np.ndarray, stretch: float, rng: np.random.Generator) -> np.ndarray:
+    """Per-axis factors in [1 - stretch, 1 + stretch], rescaled so that the stretched source
+    keeps its longest side (inference normalizes every shape to it). Shapes: source (N, 3) -> (3,)"""
+    a = rng.uniform(1.0 - stretch, 1.0 + stretch, 3)
+    extent = np.ptp(source, axis=0)
+    return a * (extent.max() / max((a * extent).max(), 1e-12))
+
+
+def stretch_samples(samples: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Surface samples stretched by ``a``: points times a, unit normals (if any) times 1 / a,
+    renormalized (normals transform by the inverse transpose). Shapes: (N, 3 or 6), (3,)"""
+    out = samples.copy()
+    out[:, :3] *= a
+    if samples.shape[1] == 6:
+        n = samples[:, 3:] / a
+        out[:, 3:] = n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
+    return out
+
+
+def stretch_grid(grid_occ: np.ndarray, a: np.ndarray, res: int, half_extent: float) -> np.ndarray:
+    """The voxel grid's occupancy fractions of the shape stretched by ``a``: the fractions read at
+    each cell centre divided by a (trilinear; empty outside the cube). A blurred estimate (its
+    cosine to the exact fractions of a stretched sphere is about 0.98 for factors 0.7 to 1.3),
+    good enough for L_vox, a cosine that only pulls the blobs onto the shape.
+    Shapes: (res³,), (3,) -> (res³,)"""
+    centres = grid_points(res, half_extent, dtype=torch.float64).numpy()  # (res³, 3)
+    step = 2.0 * half_extent / res
+    index = ((centres / a + half_extent) / step - 0.5).T  # (3, res³) in the 'ij' cell order
+    return map_coordinates(grid_occ.reshape(res, res, res), index, order=1, mode="constant", cval=0.0)
 
 
 def mesh_sequence_samples(seq, spec: SampleSpec, seed: int = 0) -> SequenceSamples:

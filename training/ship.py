@@ -203,6 +203,10 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
         out.append(f"a surface-reach term (`lambda_reach` = {train_config['lambda_reach']}: the mean distance from "
                    "the surface samples to the nearest blob centre, so that thin parts draw blobs of their own; "
                    "ablation in docs/experiments/2026-12-14-reach-term.md)")
+    if (train_config or {}).get("stretch"):
+        out.append(f"stretch augmentation (`stretch` = {train_config['stretch']}: each training pair is stretched "
+                   "along x, y and z by its own factors, a new identity; "
+                   "ablation in docs/experiments/2026-12-15-stag-legs.md)")
     return f"* Deviations from the paper: {'; '.join(out)}.\n" if out else ""
 
 

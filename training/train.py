@@ -67,6 +67,10 @@ class TrainConfig:
     # λ of L_reach, the mean distance from the target's surface samples to the nearest blob
     # centre (a deviation; 0 = off): see training.losses.surface_reach_loss.
     lambda_reach: float = 0.0
+    # Stretch augmentation (a deviation; 0 = off): each training pair is stretched along x, y, z
+    # by factors in [1 - stretch, 1 + stretch], a new identity for real data with few of them; see
+    # training.data.PairSampler.
+    stretch: float = 0.0
     # α_ns schedule: ns_values[0] until ns_breaks[0]·steps, linear to ns_values[1] at
     # ns_breaks[1]·steps, then ns_values[2] (paper: 0 until 200k, 0.5 at 250k, 0.8, of 300k).
     ns_breaks: tuple[float, float] = (0.667, 0.833)
@@ -297,7 +301,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     pct_start = min(0.5, max(cfg.pct_start, 2.0 / cfg.steps))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=pct_start,
                                                 anneal_strategy="linear")
-    sampler = PairSampler(data.splits["train"], model_cfg.n_points, cfg.n_queries, seed=cfg.seed + 1000 * env.rank)
+    sampler = PairSampler(data.splits["train"], model_cfg.n_points, cfg.n_queries, seed=cfg.seed + 1000 * env.rank,
+                          stretch=cfg.stretch, grid=(model_cfg.grid_res, model_cfg.half_extent))
     history: list[dict] = []
     step = 0
     if resuming:
