@@ -2,8 +2,9 @@
 
     python benchmarks/part_rotations.py animals ../shared/data/quaternius/animals/Stag.glb Death 9 18 26
 
-The source is frame 0 of the clip; each blob's part is the skin's dominant bone of the rest
-vertex nearest its centre (parts from the skin, to measure only). At each frame given, the pose
+The source is frame 0 of the clip; each blob's part is the skin's dominant bone of the weighted
+rest vertex nearest its centre (``EvalFrame.part_of``, as the cards' blob sanity; parts from the
+skin, to measure only). At each frame given, the pose
 is read from the mesh (``Rigger.pose_of``), and each blob's rotation is compared with its part's
 rigid rotation from frame 0 (Kabsch on the part's vertices): the angle of R_blob · R_partᵀ. Prints
 the median and largest angle per frame and the four worst blobs. A blob's rotation is not trained
@@ -19,11 +20,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
 from canor_core.geometry import quaternion_to_matrix  # noqa: E402
+from training.evaluate import EvalFrame, SkinParts  # noqa: E402
+from training.geometry import winding_inside  # noqa: E402
 from training.mesh_io import read_animated_file  # noqa: E402
 
 
@@ -63,8 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     rigger = Rigger.load(args.model)
     verts, faces, labels = seq.vertices, seq.faces, seq.labels
     rig = rigger.rig((verts[0], faces))
-    centres = np.asarray(rig.rest_pose().location)
-    part = labels[np.argmin(((verts[0][None] - centres[:, None]) ** 2).sum(-1), 1)]
+    rest = trimesh.Trimesh(verts[0], faces, process=False)
+    source = EvalFrame(rest, lambda p: winding_inside(rest, p), skin=SkinParts(list(seq.label_names), labels))
+    part = source.part_of(np.asarray(rig.rest_pose().location))
     print(f"{seq.name}, {len(verts)} frames, {rig.n_blobs} blobs, model {args.model}")
     for t in args.frames:
         pose = rigger.pose_of((verts[t], faces), rig)
