@@ -233,7 +233,7 @@ class PairSampler:
     """
 
     def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0,
-                 stretch: float = 0.0, grid: tuple[int, float] = (8, 0.75)):
+                 stretch: float = 0.0, grid: tuple[int, float] = (SampleSpec.grid_res, SampleSpec.half_extent)):
         """``stretch`` > 0: each pair is stretched along x, y and z by factors drawn from
         [1 - stretch, 1 + stretch] (source and target alike: one new identity in two poses), then
         scaled so that the source's longest side is kept, as inference normalizes it
