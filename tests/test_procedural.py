@@ -110,22 +110,26 @@ def test_parts_carry_the_shape_with_them(name, t):
         inside_carried, inside_unmoved)
 
 
-def _sphere_samples(r: float = 0.3, n: int = 2000, res: int = 8, h: float = 0.75):
-    """One frame of a sphere of radius r, its pools exact (normals, occupancies, grid fractions)."""
+def _sphere_samples(r: float = 0.3, n: int = 2000, res: int = 8, h: float = 0.75, axes=None):
+    """One frame of a sphere of radius r (or an ellipsoid of semi-axes ``axes``), its pools exact
+    (normals, occupancies, grid fractions)."""
     from canor_core.geometry import grid_cell_samples
     from training.data import SequenceSamples
 
+    ax = np.full(3, r) if axes is None else np.asarray(axes, dtype=np.float64)
     rng = np.random.default_rng(0)
     u = rng.normal(size=(n, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
+    normals = u / ax
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     uniform = rng.uniform(-h, h, (n, 3))
-    near = r * u + rng.normal(size=(n, 3)) * 0.02
+    near = ax * u + rng.normal(size=(n, 3)) * 0.02
     cells = grid_cell_samples(res, h, 6, dtype=torch.float64).numpy()
-    grid = (np.linalg.norm(cells, axis=-1) < r).mean(1)
-    seq = SequenceSamples(name="sphere", surface=np.concatenate([r * u, u], 1)[None].astype(np.float32),
-                          uniform=uniform[None], uniform_occ=(np.linalg.norm(uniform, axis=1) < r)[None] * 1.0,
-                          near=near[None], near_occ=(np.linalg.norm(near, axis=1) < r)[None] * 1.0,
-                          grid_occ=grid[None], center=np.zeros(3), extent=1.0)
+    inside = lambda x: np.linalg.norm(x / ax, axis=-1) < 1  # noqa: E731
+    seq = SequenceSamples(name="sphere", surface=np.concatenate([ax * u, normals], 1)[None].astype(np.float32),
+                          uniform=uniform[None], uniform_occ=inside(uniform)[None] * 1.0,
+                          near=near[None], near_occ=inside(near)[None] * 1.0,
+                          grid_occ=inside(cells).mean(1)[None], center=np.zeros(3), extent=1.0)
     return seq, cells
 
 
@@ -133,7 +137,7 @@ def test_stretch_makes_a_new_identity_whose_samples_agree_with_each_other():
     """A stretched pair is the ellipsoid a ⊙ sphere: its surface points lie on it with its normals,
     its queries keep their inside/outside, its grid fractions are the ellipsoid's, and its
     longest side is the source's (inference normalizes it)."""
-    from training.data import PairSampler, stretch_factors, stretch_grid
+    from training.data import PairSampler, map_grid, stretch_factors
 
     r = 0.3
     seq, cells = _sphere_samples(r)
@@ -160,4 +164,70 @@ def test_stretch_makes_a_new_identity_whose_samples_agree_with_each_other():
         PairSampler([seq], n_points=256, n_queries=400, stretch=1.5)
     # No stretch: the factors are one, the grid as it was.
     a = stretch_factors(seq.surface[0, :, :3], 0.0, np.random.default_rng(0))
-    assert np.allclose(a, 1) and np.allclose(stretch_grid(seq.grid_occ[0], a, 8, 0.75), seq.grid_occ[0])
+    assert np.allclose(a, 1)
+    assert np.allclose(map_grid(seq.grid_occ[0], np.diag(a), np.zeros(3), 8, 0.75), seq.grid_occ[0])
+
+
+def _quadric(points: np.ndarray) -> np.ndarray:
+    """The quadric x^T A x + b·x + c = 0 through the points, as (10,) coefficients with
+    negative values inside (a least-squares fit: the smallest right singular vector)."""
+    x, y, z = points.T
+    feats = np.stack([x * x, y * y, z * z, x * y, x * z, y * z, x, y, z, np.ones_like(x)], 1)
+    v = np.linalg.svd(feats)[2][-1]
+    centre = points.mean(0)
+    return v if _quadric_at(v, centre[None])[0] < 0 else -v
+
+
+def _quadric_at(v: np.ndarray, p: np.ndarray) -> np.ndarray:
+    x, y, z = p.T
+    return np.stack([x * x, y * y, z * z, x * y, x * z, y * z, x, y, z, np.ones_like(x)], 1) @ v
+
+
+def test_turn_turns_the_target_frame_as_a_whole_and_its_samples_agree():
+    """A turned target is the same ellipsoid turned about its centre: its surface points lie on
+    one quadric whose axes have the ellipsoid's lengths but not its directions, its normals are
+    that quadric's, its queries keep their inside/outside under it and its grid fractions are
+    the turned ellipsoid's; the source is not turned (the identity stays)."""
+    from training.data import PairSampler, map_grid, random_rotation
+
+    axes = np.array([0.35, 0.25, 0.15])
+    seq, cells = _sphere_samples(axes=axes)
+    batch = PairSampler([seq], n_points=400, n_queries=400, seed=5, turn=120.0, turn_share=1.0).batch(4, 0.5)
+    for i in range(4):
+        src = batch["source"][i].double().numpy()
+        assert np.allclose(((src[:, :3] / axes) ** 2).sum(1), 1, atol=1e-5)  # the source as it was
+        tgt = batch["target"][i].double().numpy()
+        v = _quadric(tgt[:, :3])
+        assert np.abs(_quadric_at(v, tgt[:, :3])).max() < 1e-4 * np.abs(v).max()  # on one quadric
+        a = np.array([[v[0], v[3] / 2, v[4] / 2], [v[3] / 2, v[1], v[5] / 2], [v[4] / 2, v[5] / 2, v[2]]])
+        centre = np.linalg.solve(a, -v[6:9] / 2)
+        k = centre @ a @ centre - v[9]  # (x - centre)^T a (x - centre) = k on the surface
+        lengths, dirs = np.linalg.eigh(a / k)
+        assert np.allclose(np.sort(1 / np.sqrt(lengths)), np.sort(axes), atol=1e-4)  # the same ellipsoid
+        assert np.abs(dirs).max(0).min() < 0.99  # turned: not along the coordinate axes
+        grad = tgt[:, :3] @ (2 * a) + v[6:9]
+        grad /= np.linalg.norm(grad, axis=1, keepdims=True)
+        assert np.all(np.einsum("ij,ij->i", grad, tgt[:, 3:]) > 0.9999)  # the turned normals
+        q = batch["queries"][i].double().numpy()
+        assert np.array_equal(batch["occupancy"][i].numpy() > 0.5, _quadric_at(v, q) < 0)
+        exact = (_quadric_at(v, cells.reshape(-1, 3)).reshape(cells.shape[:2]) < 0).mean(1)
+        got = batch["grid_occupancy"][i].numpy()
+        cos = [x @ exact / np.linalg.norm(x) / np.linalg.norm(exact) for x in (got, seq.grid_occ[0])]
+        assert cos[0] > 0.9, cos  # the turned shape's fractions (blurred: an 8³ grid of a thin shape)
+    # A quarter turn: the resampled grid is far closer to the turned fractions than the grid was.
+    k = np.array([[0, 0, 1], [0, 0, -1], [-1, 1, 0]]) / np.sqrt(2)  # the axis (1, 1, 0) / √2
+    quarter = np.eye(3) + k + k @ k
+    exact = (np.linalg.norm((cells @ quarter) / axes, axis=-1) < 1).mean(1)
+    cos = [x @ exact / np.linalg.norm(x) / np.linalg.norm(exact)
+           for x in (map_grid(seq.grid_occ[0], quarter, np.zeros(3), 8, 0.75), seq.grid_occ[0])]
+    assert cos[0] > 0.9 and cos[0] > cos[1] + 0.05, cos
+    # The angles are uniform in [0, turn] about uniform axes, and a share of the pairs only.
+    rng = np.random.default_rng(0)
+    angles = [np.degrees(np.arccos((np.trace(random_rotation(60.0, rng)) - 1) / 2)) for _ in range(2000)]
+    assert max(angles) <= 60.0 + 1e-6 and abs(np.mean(angles) - 30.0) < 1.5
+    some = PairSampler([seq], n_points=400, n_queries=400, seed=1, turn=120.0, turn_share=0.5).batch(40, 0.5)
+    turned = [not np.allclose(((t[:, :3].double().numpy() / axes) ** 2).sum(1), 1, atol=1e-4) for t in some["target"]]
+    assert 8 < sum(turned) < 32
+    for bad in ({"turn": -1.0}, {"turn": 200.0}, {"turn_share": 1.5}):
+        with pytest.raises(ValueError, match="turn"):
+            PairSampler([seq], n_points=256, n_queries=400, **bad)

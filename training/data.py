@@ -233,14 +233,22 @@ class PairSampler:
     """
 
     def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0,
-                 stretch: float = 0.0, grid: tuple[int, float] = (SampleSpec.grid_res, SampleSpec.half_extent)):
+                 stretch: float = 0.0, turn: float = 0.0, turn_share: float = 0.5,
+                 grid: tuple[int, float] = (SampleSpec.grid_res, SampleSpec.half_extent)):
         """``stretch`` > 0: each pair is stretched along x, y and z by factors drawn from
         [1 - stretch, 1 + stretch] (source and target alike: one new identity in two poses), then
         scaled so that the source's longest side is kept, as inference normalizes it
-        (see ``stretch_factors``). ``grid``: the voxel grid's resolution and half-extent, whose
-        occupancy fractions are resampled under the stretch."""
+        (see ``stretch_factors``). ``turn`` > 0 (degrees): a share ``turn_share`` of the pairs
+        has its target frame turned as a whole about its bounding-box centre, by an angle
+        uniform in [0, turn] about a uniform random axis (a new pose in which every blob must
+        turn: a body lying on its side is rare in the clips). ``grid``: the voxel grid's
+        resolution and half-extent, whose occupancy fractions are resampled under either map."""
         if not 0.0 <= stretch < 1.0:
             raise ValueError(f"stretch must be in [0, 1); got {stretch!r}")
+        if not 0.0 <= turn <= 180.0:
+            raise ValueError(f"turn must be an angle in [0, 180] degrees; got {turn!r}")
+        if not 0.0 <= turn_share <= 1.0:
+            raise ValueError(f"turn_share must be in [0, 1]; got {turn_share!r}")
         if not sequences:
             raise ValueError("no sequences to sample from")
         pools = min(min(s.surface.shape[1], s.uniform.shape[1], s.near.shape[1]) for s in sequences)
@@ -252,7 +260,7 @@ class PairSampler:
         weights = np.array([s.n_frames for s in self.sequences], dtype=np.float64)
         self.weights = weights / weights.sum()
         self.rng = np.random.default_rng(seed)
-        self.stretch, self.grid = stretch, grid
+        self.stretch, self.turn, self.turn_share, self.grid = stretch, turn, turn_share, grid
 
     def state(self) -> dict:
         return self.rng.bit_generator.state
@@ -275,11 +283,18 @@ class PairSampler:
             out["occupancy"].append(np.concatenate([seq.uniform_occ[m2, iu], seq.near_occ[m2, inn]]))
             out["grid_occupancy"].append(seq.grid_occ[m2])
             if self.stretch:
-                a = stretch_factors(out["source"][-1][:, :3], self.stretch, rng)
+                a = np.diag(stretch_factors(out["source"][-1][:, :3], self.stretch, rng))
                 for key in ("source", "target"):
-                    out[key][-1] = stretch_samples(out[key][-1], a)
-                out["queries"][-1] = out["queries"][-1] * a
-                out["grid_occupancy"][-1] = stretch_grid(out["grid_occupancy"][-1], a, *self.grid)
+                    out[key][-1] = map_samples(out[key][-1], a)
+                out["queries"][-1] = out["queries"][-1] @ a.T
+                out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], a, np.zeros(3), *self.grid)
+            if self.turn and rng.random() < self.turn_share:
+                r = random_rotation(self.turn, rng)
+                pts = out["target"][-1][:, :3]
+                c = 0.5 * (pts.min(0) + pts.max(0))
+                out["target"][-1] = map_samples(out["target"][-1], r, c)
+                out["queries"][-1] = (out["queries"][-1] - c) @ r.T + c
+                out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], r, c, *self.grid)
         return {k: torch.from_numpy(np.stack(v).astype(np.float32)) for k, v in out.items()}
 
 
@@ -291,26 +306,38 @@ def stretch_factors(source: np.ndarray, stretch: float, rng: np.random.Generator
     return a * (extent.max() / max((a * extent).max(), 1e-12))
 
 
-def stretch_samples(samples: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Surface samples stretched by ``a``: points times a, unit normals (if any) times 1 / a,
-    renormalized (normals transform by the inverse transpose). Shapes: (N, 3 or 6), (3,)"""
+def random_rotation(max_degrees: float, rng: np.random.Generator) -> np.ndarray:
+    """A rotation matrix about a uniform random axis by an angle uniform in [0, max_degrees]."""
+    axis = rng.normal(size=3)
+    axis /= max(np.linalg.norm(axis), 1e-12)
+    angle = np.radians(rng.uniform(0.0, max_degrees))
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)  # Rodrigues
+
+
+def map_samples(samples: np.ndarray, a: np.ndarray, centre: np.ndarray | None = None) -> np.ndarray:
+    """Surface samples under the linear map ``a`` about ``centre`` (default the origin): points
+    (p - c) a^T + c, unit normals (if any) by the inverse transpose, renormalized.
+    Shapes: (N, 3 or 6), (3, 3), (3,)"""
+    c = np.zeros(3) if centre is None else centre
     out = samples.copy()
-    out[:, :3] *= a
+    out[:, :3] = (samples[:, :3] - c) @ a.T + c
     if samples.shape[1] == 6:
-        n = samples[:, 3:] / a
+        n = samples[:, 3:] @ np.linalg.inv(a)  # n a^{-1}: the rows of (a^{-T} n^T)^T
         out[:, 3:] = n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
     return out
 
 
-def stretch_grid(grid_occ: np.ndarray, a: np.ndarray, res: int, half_extent: float) -> np.ndarray:
-    """The voxel grid's occupancy fractions of the shape stretched by ``a``: the fractions read at
-    each cell centre divided by a (trilinear; empty outside the cube). A blurred estimate (its
-    cosine to the exact fractions of a stretched sphere is about 0.98 for factors 0.7 to 1.3),
-    good enough for L_vox, a cosine that only pulls the blobs onto the shape.
-    Shapes: (res³,), (3,) -> (res³,)"""
+def map_grid(grid_occ: np.ndarray, a: np.ndarray, centre: np.ndarray, res: int, half_extent: float) -> np.ndarray:
+    """The voxel grid's occupancy fractions of the shape under the linear map ``a`` about
+    ``centre``: the fractions read (trilinear; empty outside the cube) at each cell centre mapped
+    back, a^{-1} (x - c) + c. A blurred estimate (under a stretch by 0.7 to 1.3 its cosine to a
+    stretched sphere's exact fractions is about 0.98), good enough for L_vox, a cosine that only
+    pulls the blobs onto the shape. Shapes: (res³,), (3, 3), (3,) -> (res³,)"""
     centres = grid_points(res, half_extent, dtype=torch.float64).numpy()  # (res³, 3)
     step = 2.0 * half_extent / res
-    index = ((centres / a + half_extent) / step - 0.5).T  # (3, res³) in the 'ij' cell order
+    back = (centres - centre) @ np.linalg.inv(a).T + centre
+    index = ((back + half_extent) / step - 0.5).T  # (3, res³) in the 'ij' cell order
     return map_coordinates(grid_occ.reshape(res, res, res), index, order=1, mode="constant", cval=0.0)
 
 

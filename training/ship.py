@@ -207,6 +207,11 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
         out.append(f"stretch augmentation (`stretch` = {train_config['stretch']}: each training pair is stretched "
                    "along x, y and z by its own factors, a new identity; "
                    "ablation in docs/experiments/2026-12-15-stag-legs.md)")
+    if (train_config or {}).get("turn"):
+        out.append(f"turn augmentation (`turn` = {train_config['turn']}°, `turn_share` = "
+                   f"{train_config.get('turn_share', 0.5)}: that share of the training pairs has its target frame "
+                   "turned as a whole about a random axis, so that every blob must turn with it; "
+                   "ablation in docs/experiments/2026-12-15-turned-bodies.md)")
     return f"* Deviations from the paper: {'; '.join(out)}.\n" if out else ""
 
 

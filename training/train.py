@@ -71,6 +71,11 @@ class TrainConfig:
     # by factors in [1 - stretch, 1 + stretch], a new identity for real data with few of them; see
     # training.data.PairSampler.
     stretch: float = 0.0
+    # Turn augmentation (a deviation; 0 = off): a share turn_share of the training pairs has its
+    # target frame turned as a whole by up to `turn` degrees about a random axis, so that every
+    # blob must turn with it (a body on its side is rare in the clips); see training.data.PairSampler.
+    turn: float = 0.0
+    turn_share: float = 0.5
     # α_ns schedule: ns_values[0] until ns_breaks[0]·steps, linear to ns_values[1] at
     # ns_breaks[1]·steps, then ns_values[2] (paper: 0 until 200k, 0.5 at 250k, 0.8, of 300k).
     ns_breaks: tuple[float, float] = (0.667, 0.833)
@@ -302,7 +307,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=pct_start,
                                                 anneal_strategy="linear")
     sampler = PairSampler(data.splits["train"], model_cfg.n_points, cfg.n_queries, seed=cfg.seed + 1000 * env.rank,
-                          stretch=cfg.stretch, grid=(model_cfg.grid_res, model_cfg.half_extent))
+                          stretch=cfg.stretch, turn=cfg.turn, turn_share=cfg.turn_share,
+                          grid=(model_cfg.grid_res, model_cfg.half_extent))
     history: list[dict] = []
     step = 0
     if resuming:
