@@ -7,9 +7,10 @@ Rigs the sample mesh with a bundled model through the Blender add-on's API, keyf
 edits of its blobs, bakes them onto the mesh (keep-my-mesh mode, PC2 + Mesh Cache modifier),
 and writes into ``--out``. The edits are what an animator would make: for a humanoid (the
 ``characters`` model, or ``--edits humanoid``) an arm raised, a knee bent and the head
-turned, each a rotation of the blobs on that limb about its joint; for other shapes
-(``--edits generic``) the lowest blob lifted, the highest turned, the most central one
-scaled up. Written:
+turned, each a rotation of the blobs on that limb about its joint; for a four-legged animal
+(the ``animals`` and ``quadruped`` models, or ``--edits quadruped``) a front leg raised, the
+head turned and a hind leg swung back, the same way; for other shapes (``--edits generic``)
+the lowest blob lifted, the highest turned, the most central one scaled up. Written:
 
 * ``<mesh>_canor.blend``: the rig, its keyframes and the baked animation (open it in Blender);
 * ``<mesh>_<rig>.pc2``: the mesh cache; ``frames/*.obj``: the re-posed mesh at the keyframes;
@@ -32,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 KEYFRAMES = (1, 9, 17, 25)  # rest, then one edit per keyframe
+AUTO_EDITS = {"characters": "humanoid", "animals": "quadruped", "quadruped": "quadruped"}  # --edits auto
 
 
 @dataclass
@@ -96,6 +98,76 @@ def humanoid_edits(loc: np.ndarray, verts: np.ndarray) -> list[Edit]:
     return edits
 
 
+def legs_top(samples: np.ndarray) -> tuple[float, int]:
+    """Where a standing animal's legs meet its body, as a fraction of its height, and its long
+    horizontal axis (0: X, 1: Y). A horizontal slice through the legs crosses a few thin
+    columns; one through the body fills most of the length: the legs end at the lowest slice
+    whose surface ``samples`` (S, 3) cover over 60 % of the length (in 30 bins)."""
+    lo, hi = samples.min(0), samples.max(0)
+    long = int(np.argmax((hi - lo)[:2]))
+    h = hi[2] - lo[2]
+    for f in np.linspace(0.05, 0.9, 35):
+        cut = samples[np.abs(samples[:, 2] - (lo[2] + f * h)) < 0.02 * h, long]
+        if len(cut) >= 10 and (np.histogram(cut, bins=30, range=(lo[long], hi[long]))[0] > 0).mean() > 0.6:
+            return float(f), long
+    return 0.5, long
+
+
+def quadruped_edits(loc: np.ndarray, samples: np.ndarray) -> list[Edit]:
+    """Raise the left front leg, turn the head, swing the right hind leg back, for an animal
+    standing on four legs (Z up, as Blender imports glTF; its length along X or Y). Measured
+    on the surface ``samples`` (S, 3): the long axis, the head's end (the one under the
+    highest 10 % of the surface), the legs' top (``legs_top``). A leg's blobs (rest locations
+    ``loc``, (K, 3)) sit below a little over the legs' top, on its side (a fifth of the
+    stance's half-width out), at its end and above its foot (within an eighth of the length of
+    the lowest one); they turn about the leg's top, the foot forward and up, or back. The
+    head's blobs sit on the centre line above the back (its top halfway to the tail), beyond
+    the front feet; they turn about the vertical through their mean. An edit whose part
+    holds no blob is left out."""
+    lo, hi = samples.min(0), samples.max(0)
+    top_f, long = legs_top(samples)
+    h, side_axis = hi[2] - lo[2], 1 - long
+    centre = 0.5 * (lo + hi)
+    high = samples[samples[:, 2] >= np.quantile(samples[:, 2], 0.9)]
+    ahead = 1.0 if np.median(high[:, long]) >= centre[long] else -1.0  # the head's end along the long axis
+    forward, up = np.eye(3)[long] * ahead, np.eye(3)[2]
+    left = np.cross(up, forward)  # the animal's left, facing forward
+    leg_z = min(top_f + 0.05, 0.6)
+    at_legs = samples[samples[:, 2] < lo[2] + leg_z * h]  # the width of the stance, not of antlers or ears
+    half_width = float(np.abs(at_legs[:, side_axis] - centre[side_axis]).max())
+    z = (loc[:, 2] - lo[2]) / h
+    side = (loc - centre) @ left / half_width  # -1 (right) .. 1 (left)
+    front = (loc - centre) @ forward  # along the length, + toward the head
+    edits = []
+
+    def toward(edit: Edit, tip: int, goal: np.ndarray) -> Edit:  # the sign that moves the tip toward goal
+        return max((edit, replace(edit, angle=-edit.angle)), key=lambda e: float(e.moved(loc[tip]) @ goal))
+
+    leg_z = min(top_f + 0.05, 0.6)
+    feet = {}
+    legs = (("left front leg raised 60°", 1, 1, KEYFRAMES[1], 60, forward + up),
+            ("right hind leg swung back 45°", -1, -1, KEYFRAMES[3], 45, -forward))
+    for name, at_side, at_end, frame, angle, goal in legs:
+        leg = np.flatnonzero((z < leg_z) & (side * at_side > 0.2) & (front * at_end > 0))
+        feet[at_end] = front[(z < leg_z) & (front * at_end > 0)]
+        if not len(leg):
+            continue
+        foot = leg[z[leg].argmin()]
+        leg = leg[np.abs(front[leg] - front[foot]) < 0.12 * (hi - lo)[long]]  # above the foot, not the belly
+        pivot = loc[leg].mean(0)
+        pivot[2] = lo[2] + leg_z * h
+        tip = int(leg[z[leg].argmin()])
+        edits.append(toward(Edit(frame, name, leg.tolist(), pivot, left, np.radians(angle)), tip, goal))
+    front_feet = float(np.median(feet[1])) if len(feet[1]) else 0.0
+    rump = samples[np.abs((samples - centre) @ forward + 0.25 * (hi - lo)[long]) < 0.1 * (hi - lo)[long]]
+    back = (rump[:, 2].max() - lo[2]) / h  # the top of the back, halfway to the tail (clear of antlers)
+    head = np.flatnonzero((z > back) & (np.abs(side) < 0.3) & (front > front_feet))
+    if len(head):
+        neck = centre + forward * float(front[head].mean())
+        edits.append(Edit(KEYFRAMES[2], "head turned 45°", head.tolist(), neck, up, np.radians(45)))
+    return sorted(edits, key=lambda e: e.frame)
+
+
 def sample_mesh(model: str):
     """The bundled sample of a bundled model: ``<name>.sample.ply`` beside its checkpoint."""
     import trimesh
@@ -108,8 +180,12 @@ def sample_mesh(model: str):
     return trimesh.load(path, process=False), path.stem.replace(".sample", "")
 
 
-def edit_blobs(root, api, humanoid: bool = False, verts: np.ndarray | None = None) -> None:
-    """Keyframe three edits of the rest pose at KEYFRAMES (object space of the mesh)."""
+def edit_blobs(root, api, kind: str = "generic", verts: np.ndarray | None = None,
+               samples: np.ndarray | None = None) -> None:
+    """Keyframe three edits of the rest pose at KEYFRAMES (object space of the mesh): ``kind``
+    "humanoid" (``humanoid_edits`` of the vertices ``verts``), "quadruped" (``quadruped_edits``
+    of the surface ``samples``) or "generic". Humanoid and quadruped edits whose part holds no
+    blob are left out; when none is left, the generic edits are made instead."""
     from mathutils import Matrix, Quaternion
 
     blobs = api.blobs_of(root)
@@ -119,8 +195,9 @@ def edit_blobs(root, api, humanoid: bool = False, verts: np.ndarray | None = Non
             b.keyframe_insert(path, frame=KEYFRAMES[0])
             b.keyframe_insert(path, frame=KEYFRAMES[-1] + 8)  # back to rest at the end
     loc = np.array([b.canor.rest_location[:] for b in blobs])
-    if humanoid:
-        edits = humanoid_edits(loc, verts)
+    edits = (humanoid_edits(loc, verts) if kind == "humanoid" else
+             quadruped_edits(loc, samples) if kind == "quadruped" else [])
+    if edits:
         steps = 4  # keys along the arc each way: location alone would cut the chord
         for edit in edits:
             for i in range(-steps, steps + 1):  # rest 8 frames before, the full turn at edit.frame, rest after
@@ -133,6 +210,8 @@ def edit_blobs(root, api, humanoid: bool = False, verts: np.ndarray | None = Non
                     blobs[k].keyframe_insert("rotation_quaternion", frame=edit.frame + 2 * i)
         print("[demo] edits: " + "; ".join(f"{e.what} (blobs {', '.join(map(str, e.blobs))})" for e in edits))
         return
+    if kind != "generic":
+        print(f"[demo] no part of the {kind} edits holds a blob: generic edits instead")
     height = float(np.ptp(loc[:, 2])) or 1.0
     low, high = int(loc[:, 2].argmin()), int(loc[:, 2].argmax())
     middle = int(np.linalg.norm(loc - loc.mean(0), axis=1).argmin())
@@ -211,8 +290,9 @@ def main(argv=None) -> int:
     parser.add_argument("--mesh", help="mesh file to re-pose (default: the model's bundled sample)")
     parser.add_argument("--out", default="out/demo")
     parser.add_argument("--no-render", action="store_true", help="skip the PNG strip")
-    parser.add_argument("--edits", choices=("auto", "humanoid", "generic"), default="auto",
-                        help="which edits to keyframe (auto: humanoid for the characters model)")
+    parser.add_argument("--edits", choices=("auto", "humanoid", "quadruped", "generic"), default="auto",
+                        help="which edits to keyframe (auto: humanoid for the characters model, quadruped for "
+                             "the animals and quadruped models, else generic)")
     parser.add_argument("--armature", action="store_true",
                         help="also convert the rig into an armature, render it and export a .glb")
     args = parser.parse_args(argv)
@@ -226,6 +306,7 @@ def main(argv=None) -> int:
     import canor_blender
     from canor_blender import api
     from canor_core import bundled_models
+    from canor_core.inference import surface_samples
 
     model = args.model or next(iter(bundled_models()), None)
     if model is None:
@@ -248,9 +329,10 @@ def main(argv=None) -> int:
         root = api.rig_object(obj, model)
         print(f"[demo] rigged '{name}' ({len(mesh.vertices):,} vertices) with model {model}: "
               f"{len(api.blobs_of(root))} blobs")
-        humanoid = args.edits == "humanoid" or (args.edits == "auto" and model == "characters")
+        kind = args.edits if args.edits != "auto" else AUTO_EDITS.get(model, "generic")
         try:
-            edit_blobs(root, api, humanoid, np.asarray(mesh.vertices))
+            edit_blobs(root, api, kind, np.asarray(mesh.vertices),
+                       surface_samples((mesh.vertices, mesh.faces), 20000, seed=0))
         except ValueError as exc:
             raise SystemExit(f"error: {exc}") from None
         api.export_poses(scene, root, out / "poses.json")

@@ -111,6 +111,30 @@ def test_demo_converts_to_an_armature_and_exports_it(shipped, tmp_path):
     assert (out / "toy_armature.glb").stat().st_size > 0
 
 
+def test_demo_makes_the_quadruped_edits_on_the_bundled_quadruped(tmp_path, capsys):
+    """--edits auto picks the quadruped edits for the bundled quadruped; each finds its blobs on
+    the bundled sample and moves the part it names (the left front foot forward and up)."""
+    pytest.importorskip("bpy")
+    sys.path.insert(0, str(ROOT))
+    import trimesh
+
+    import demo
+
+    out = tmp_path / "demo"
+    assert demo.main(["--model", "quadruped", "--out", str(out), "--no-render"]) == 0
+    said = capsys.readouterr().out
+    assert all(edit in said for edit in ("left front leg raised 60°", "head turned 45°", "right hind leg swung back"))
+    rest, raised = (trimesh.load(out / "frames" / f"quadruped_{f:04d}.obj", process=False).vertices
+                    for f in demo.KEYFRAMES[:2])
+    # The sample faces +X (its head's end), so its left is +Y: the lowest left front vertices.
+    foot = (rest[:, 0] > 0.1) & (rest[:, 1] > 0.03) & (rest[:, 2] < 0.05)
+    assert foot.sum() > 10
+    step = (raised - rest)[foot].mean(0)
+    assert step[0] > 0.05 and step[2] > 0.05, step
+    others = (rest[:, 0] < -0.1) & (rest[:, 2] < 0.05)  # the hind feet stay
+    assert np.abs(raised - rest)[others].max() < 0.02
+
+
 def test_humanoid_edits_raise_the_arm_bend_the_knee_and_turn_the_head():
     import demo
 
@@ -136,6 +160,36 @@ def test_humanoid_edits_raise_the_arm_bend_the_knee_and_turn_the_head():
         demo.humanoid_edits(loc[:, [0, 2, 1]], body[:, [0, 2, 1]])  # a glTF's Y-up, unconverted
     no_arms = demo.humanoid_edits(loc[[0, 4, 5, 6]], body)
     assert [e.what.split()[1] for e in no_arms] == ["knee", "turned"]
+
+
+def test_quadruped_edits_raise_a_front_leg_turn_the_head_and_swing_a_hind_leg():
+    import demo
+
+    rng = np.random.default_rng(0)
+
+    def box(lo, hi, n):
+        lo, hi = np.array(lo, float), np.array(hi, float)
+        return rng.uniform(lo, hi, (int(n * np.prod(hi - lo) ** (2 / 3) * 40), 3))
+    # Facing -Y (glTF in Blender): legs to 0.4, body 0.4-0.7, a neck and head up to 1.0 at the front.
+    legs = [box((x - 0.06, y - 0.06, 0.0), (x + 0.06, y + 0.06, 0.42), 400) for x in (-0.2, 0.2) for y in (-0.6, 0.6)]
+    samples = np.concatenate(legs + [box((-0.25, -0.7, 0.4), (0.25, 0.7, 0.7), 400),
+                                     box((-0.1, -1.0, 0.6), (0.1, -0.7, 1.0), 400)])
+    loc = np.array([[0.2, -0.6, 0.05], [0.2, -0.6, 0.3], [-0.2, -0.6, 0.05], [0.2, 0.6, 0.05], [-0.2, 0.6, 0.05],
+                    [-0.2, 0.6, 0.3], [0, 0, 0.55], [0, -0.85, 0.9]])
+    raised, head, swung = demo.quadruped_edits(loc, samples)
+    assert (raised.blobs, head.blobs, swung.blobs) == ([0, 1], [7], [4, 5])  # left is +X facing -Y
+    foot = raised.moved(loc[0])
+    assert foot[1] < loc[0, 1] - 0.1 and foot[2] > loc[0, 2] + 0.05  # forward and up
+    assert swung.moved(loc[4])[1] > loc[4, 1] + 0.1  # back
+    assert np.allclose(head.moved(loc[7]), loc[7], atol=1e-4) and abs((head.rotation() @ [0, -1.0, 0])[0]) > 0.6
+    # The same animal along X, facing +X: its left is +Y, the same blobs.
+    turn = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])  # -Y -> +X
+    again = demo.quadruped_edits(loc @ turn.T, samples @ turn.T)
+    assert [e.blobs for e in again] == [[0, 1], [7], [4, 5]]
+    assert again[0].moved(loc[0] @ turn.T)[0] > loc[0] @ turn.T[:, 0] + 0.1  # the foot forward, along +X
+    # No blob on a leg's side or above the back: those edits are left out.
+    centred = demo.quadruped_edits(loc[[6]], samples)
+    assert centred == []
 
 
 class _GluedRigger:
