@@ -188,3 +188,37 @@ def test_reach_term_is_off_by_default_and_draws_a_blob_to_an_unheld_part():
     assert torch.isclose(with_reach["loss"], paper["loss"] + 2.0 * reach.detach())
     with pytest.raises(ValueError, match="surface"):
         canor_loss(outputs, occupancy, grid_occupancy, 0.1, lambda_reach=2.0)
+
+
+def test_turn_term_is_zero_for_blobs_that_turn_with_the_body_and_grows_with_the_error():
+    """L_turn holds the blobs read from a turned frame to the upright frame's blobs turned:
+    zero when centres and rotations turned with it (q and -q alike), about 1 for rotations
+    left unturned by a half turn, and its gradient turns the student toward the teacher."""
+    from canor_core.geometry import quaternion_multiply, quaternion_to_matrix
+    from training.losses import turn_consistency_loss
+
+    gen = torch.Generator().manual_seed(0)
+    B, K = 2, 6
+    x = torch.randn(B, K, 3, generator=gen) * 0.3
+    r = torch.nn.functional.normalize(torch.randn(B, K, 4, generator=gen), dim=-1)
+    upright = Blobs(x=x, r=r, s=torch.full((B, K, 1), 0.1), o=torch.ones(B, K), f=torch.zeros(B, K, 4))
+    axis = torch.nn.functional.normalize(torch.randn(B, 3, generator=gen), dim=-1)
+    half = torch.full((B, 1), torch.pi / 4)  # quarter turns: q = (cos, sin · axis) of half the angle
+    q = torch.cat([torch.cos(half), torch.sin(half) * axis], -1)  # (B, 4)
+    turn = quaternion_to_matrix(q)  # (B, 3, 3)
+    centre = torch.randn(B, 3, generator=gen) * 0.1
+    x_turned = torch.einsum("bij,bkj->bki", turn, x - centre[:, None]) + centre[:, None]
+    r_turned = quaternion_multiply(q[:, None].expand(B, K, 4), r)
+    sign = torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])[None, :, None]  # q and -q are one rotation
+    turned = upright.with_pose(x_turned, r_turned * sign)
+    assert turn_consistency_loss(turned, upright, turn, centre, 0.12) < 1e-10
+    stiff = upright.with_pose(x_turned, r)  # centres turned, rotations read as if upright
+    wrong = turn_consistency_loss(stiff, upright, turn, centre, 0.12)
+    frob = ((quaternion_to_matrix(r) - turn[:, None] @ quaternion_to_matrix(r)) ** 2).sum((-1, -2)) / 8
+    assert torch.isclose(wrong, frob.mean()) and 0.2 < wrong < 1.0
+    moved = upright.with_pose(x_turned + torch.tensor([0.012, 0, 0]), r_turned)
+    assert torch.isclose(turn_consistency_loss(moved, upright, turn, centre, 0.12), torch.tensor(0.01), atol=1e-6)
+    student = r.clone().requires_grad_(True)
+    turn_consistency_loss(upright.with_pose(x_turned, student), upright, turn, centre, 0.12).backward()
+    stepped = torch.nn.functional.normalize(student.detach() - 0.1 * student.grad, dim=-1)
+    assert turn_consistency_loss(upright.with_pose(x_turned, stepped), upright, turn, centre, 0.12) < wrong

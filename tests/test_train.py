@@ -109,3 +109,17 @@ def test_warm_start_refuses_another_model_config(tmp_path, cache, capsys):
     assert main(["--preset", "test", f"out_dir={tmp_path / 'c'}", f"cache_dir={cache}",
                  f"init_from={tmp_path / 'missing.safetensors'}"]) == 2
     assert "missing.safetensors" in capsys.readouterr().err
+
+
+def test_turn_term_trains_with_turned_pairs_and_needs_them(tmp_path, cache):
+    """lambda_turn adds L_turn over the turned pairs (logged as `turn`); without turned pairs
+    (turn = 0) it is refused rather than silently zero."""
+    lines = []
+    result = train(small(tmp_path, cache, turn=90.0, turn_share=1.0, lambda_turn=1.0), log=lines.append)
+    assert result["step"] == 12
+    logged = [ln for ln in lines if ln.startswith("[train] step")]
+    assert logged and all(", turn " in ln for ln in logged)
+    turn = [float(ln.split(", turn ")[1].split(")")[0]) for ln in logged]
+    assert all(np.isfinite(turn)) and max(turn) > 0
+    with pytest.raises(ValueError, match="lambda_turn needs turned pairs"):
+        train(small(tmp_path / "b", cache, lambda_turn=1.0), log=lambda *a: None)

@@ -241,7 +241,9 @@ class PairSampler:
         (see ``stretch_factors``). ``turn`` > 0 (degrees): a share ``turn_share`` of the pairs
         has its target frame turned as a whole about its bounding-box centre, by an angle
         uniform in [0, turn] about a uniform random axis (a new pose in which every blob must
-        turn: a body lying on its side is rare in the clips). ``grid``: the voxel grid's
+        turn: a body lying on its side is rare in the clips); the batch then also holds each
+        pair's ``turn`` (B, 3, 3) and ``turn_centre`` (B, 3) (the identity and zero for a pair
+        left upright), for ``training.losses.turn_consistency_loss``. ``grid``: the voxel grid's
         resolution and half-extent, whose occupancy fractions are resampled under either map."""
         if not 0.0 <= stretch < 1.0:
             raise ValueError(f"stretch must be in [0, 1); got {stretch!r}")
@@ -288,13 +290,17 @@ class PairSampler:
                     out[key][-1] = map_samples(out[key][-1], a)
                 out["queries"][-1] = out["queries"][-1] @ a.T
                 out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], a, np.zeros(3), *self.grid)
-            if self.turn and rng.random() < self.turn_share:
-                r = random_rotation(self.turn, rng)
-                pts = out["target"][-1][:, :3]
-                c = 0.5 * (pts.min(0) + pts.max(0))
-                out["target"][-1] = map_samples(out["target"][-1], r, c)
-                out["queries"][-1] = (out["queries"][-1] - c) @ r.T + c
-                out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], r, c, *self.grid)
+            if self.turn:
+                r, c = np.eye(3), np.zeros(3)
+                if rng.random() < self.turn_share:
+                    r = random_rotation(self.turn, rng)
+                    pts = out["target"][-1][:, :3]
+                    c = 0.5 * (pts.min(0) + pts.max(0))
+                    out["target"][-1] = map_samples(out["target"][-1], r, c)
+                    out["queries"][-1] = (out["queries"][-1] - c) @ r.T + c
+                    out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], r, c, *self.grid)
+                out.setdefault("turn", []).append(r)  # the identity for a pair left upright
+                out.setdefault("turn_centre", []).append(c)
         return {k: torch.from_numpy(np.stack(v).astype(np.float32)) for k, v in out.items()}
 
 

@@ -5,6 +5,9 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from canor_core.blobs import Blobs
+from canor_core.geometry import quaternion_to_matrix
+
 
 def reconstruction_loss(logits: torch.Tensor, occupancy: torch.Tensor) -> torch.Tensor:
     """Binary cross-entropy of occupancy logits. Shapes: (B, Q), (B, Q) in [0, 1] -> ()"""
@@ -30,6 +33,22 @@ def surface_reach_loss(surface: torch.Tensor, centres: torch.Tensor) -> torch.Te
     body. Shapes: surface (B, N, 3), centres (B, K, 3) -> ()
     """
     return torch.cdist(surface, centres).min(-1).values.mean()
+
+
+def turn_consistency_loss(turned: Blobs, upright: Blobs, turn: torch.Tensor, centre: torch.Tensor,
+                          scale: float) -> torch.Tensor:
+    """L_turn: the blobs read from a frame turned as a whole by ``turn`` about ``centre`` must be
+    the blobs read from the frame itself, turned: each centre x -> turn (x - c) + c, each
+    rotation R -> turn R. The squared distance of the centres (in units of ``scale``, the
+    initial radius) plus the squared Frobenius distance of the rotation matrices over 8 (both
+    0 when they agree; the rotations' at most 1). ``upright``, the teacher, is read from the
+    unturned frame, which the clips hold; the caller detaches it.
+    Shapes: turned, upright (B, K), turn (B, 3, 3), centre (B, 3) -> ()"""
+    want_x = torch.einsum("bij,bkj->bki", turn, upright.x - centre[:, None]) + centre[:, None]
+    want_r = turn[:, None] @ quaternion_to_matrix(upright.r)  # (B, K, 3, 3)
+    rot = ((quaternion_to_matrix(turned.r) - want_r) ** 2).sum((-1, -2)) / 8.0  # (B, K)
+    pos = ((turned.x - want_x) ** 2).sum(-1) / scale ** 2  # (B, K)
+    return (rot + pos).mean()
 
 
 def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Tensor,

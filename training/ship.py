@@ -210,8 +210,11 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
     if (train_config or {}).get("turn"):
         out.append(f"turn augmentation (`turn` = {train_config['turn']}°, `turn_share` = "
                    f"{train_config.get('turn_share', 0.5)}: that share of the training pairs has its target frame "
-                   "turned as a whole about a random axis, so that every blob must turn with it; "
-                   "ablation in docs/experiments/2026-12-15-turned-bodies.md)")
+                   "turned as a whole about a random axis, so that every blob must turn with it"
+                   + (f", held to it by a turn-consistency term (`lambda_turn` = {train_config['lambda_turn']}: the "
+                      "blobs read from a turned frame must be those of the upright frame, turned)"
+                      if train_config.get("lambda_turn") else "")
+                   + "; ablation in docs/experiments/2026-12-15-turned-bodies.md)")
     return f"* Deviations from the paper: {'; '.join(out)}.\n" if out else ""
 
 

@@ -29,10 +29,11 @@ import torch
 import torch.distributed as dist
 
 from canor_core import PRESETS, CanorConfig, CanorModel, load_checkpoint, save_checkpoint
+from canor_core.blobs import Blobs
 from canor_core.errors import CanorError, ConfigError
 
 from .data import CategoryData, PairSampler, SampleSpec, load_mesh_category, load_procedural
-from .losses import canor_loss
+from .losses import canor_loss, turn_consistency_loss
 from .state import load_train_state, read_train_state, save_train_state
 
 
@@ -76,6 +77,9 @@ class TrainConfig:
     # blob must turn with it (a body on its side is rare in the clips); see training.data.PairSampler.
     turn: float = 0.0
     turn_share: float = 0.5
+    # λ of L_turn (a deviation; 0 = off; needs turn > 0): the blobs read from a turned target must
+    # be those read from the upright one, turned; see training.losses.turn_consistency_loss.
+    lambda_turn: float = 0.0
     # α_ns schedule: ns_values[0] until ns_breaks[0]·steps, linear to ns_values[1] at
     # ns_breaks[1]·steps, then ns_values[2] (paper: 0 until 200k, 0.5 at 250k, 0.8, of 300k).
     ns_breaks: tuple[float, float] = (0.667, 0.833)
@@ -277,6 +281,23 @@ def load_data(cfg: TrainConfig, log=print) -> CategoryData:
                            spec=spec, cache_dir=cfg.cache_dir, workers=cfg.data_workers, log=log)
 
 
+def turn_term(model: CanorModel, turned: Blobs, batch: dict[str, torch.Tensor], cfg: TrainConfig) -> torch.Tensor:
+    """L_turn over the batch's turned pairs (zero when none is turned): their targets turned
+    back upright are read again, without gradients (the teacher), and ``turned``, the blobs
+    read from the turned targets (B, K), is held to them turned (``turn_consistency_loss``)."""
+    turn, centre = batch["turn"], batch["turn_centre"]  # (B, 3, 3), (B, 3)
+    chosen = (turn - torch.eye(3, device=turn.device)).abs().amax((-1, -2)) > 1e-6  # (B,)
+    if not chosen.any():
+        return turned.x.sum() * 0.0
+    turn, centre, target = turn[chosen], centre[chosen], batch["target"][chosen]
+    upright = (target[..., :3] - centre[:, None]) @ turn + centre[:, None]  # rows: turnᵀ (p - c) + c
+    if target.shape[-1] > 3:
+        upright = torch.cat([upright, target[..., 3:] @ turn], -1)  # the unit normals turned back
+    with torch.no_grad():
+        teacher = model.encode(upright)["blobs"]
+    return turn_consistency_loss(turned[chosen], teacher, turn, centre, model.cfg.init_radius)
+
+
 def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[str, Any]:
     """Run (or resume) training; returns a summary. ``stop_after`` ends the process early
     after that many steps, as an interruption would (for tests of resuming)."""
@@ -288,6 +309,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     out.mkdir(parents=True, exist_ok=True)
     ckpt_path, state_path = out / "checkpoint.safetensors", out / "train_state.safetensors"
     model_cfg = cfg.model_config()
+    if cfg.lambda_turn and not cfg.turn:
+        raise ConfigError("lambda_turn needs turned pairs: set turn (degrees) above 0")
     torch.manual_seed(cfg.seed)
 
     resuming = ckpt_path.exists() and state_path.exists()
@@ -358,6 +381,9 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         outputs = {k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in outputs.items()}
         terms = canor_loss(outputs, batch["occupancy"], batch["grid_occupancy"], cfg.lambda_vox,
                            cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3])
+        if cfg.lambda_turn:
+            terms["turn"] = turn_term(model, outputs["target"]["blobs"], batch, cfg)
+            terms["loss"] = terms["loss"] + cfg.lambda_turn * terms["turn"]
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -374,7 +400,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             mean = {k: float(np.mean([x[k] for x in losses])) for k in losses[0]}
             eta = (cfg.steps - step) / max(rate, 1e-9)
             say(f"[train] step {step}/{cfg.steps} loss {mean['loss']:.4f} (recon {mean['recon']:.4f}, "
-                f"vox {mean['vox']:.4f}" + "".join(f", {k} {mean[k]:.4f}" for k in ("cover", "reach") if k in mean)
+                f"vox {mean['vox']:.4f}"
+                + "".join(f", {k} {mean[k]:.4f}" for k in ("cover", "reach", "turn") if k in mean)
                 + f") α_ns {alpha_ns(step - 1, cfg):.2f} lr {lr:.2e} "
                 f"{rate:.2f} it/s ETA {eta / 60:.1f} min")
             history.append({"step": step, "wall_s": round(dt, 3), **{k: round(v, 6) for k, v in mean.items()}})
