@@ -6,7 +6,8 @@ The source is frame 0 of the clip; each blob's part is the skin's dominant bone 
 rest vertex nearest its centre (``EvalFrame.part_of``, as the cards' blob sanity; parts from the
 skin, to measure only). At each frame given, the pose
 is read from the mesh (``Rigger.pose_of``), and each blob's rotation is compared with its part's
-rigid rotation from frame 0 (Kabsch on the part's vertices): the angle of R_blob · R_partᵀ. Prints
+rigid rotation from frame 0 (Kabsch on the part's vertices): the angle of (R_blob · R_blob,restᵀ) ·
+R_partᵀ, the blob's turn from its rest rotation against the part's. Prints
 the median and largest angle per frame and the four worst blobs. A blob's rotation is not trained
 against a part's (the network has no part labels), so this is a diagnostic: a rig whose blobs all
 read a rotation far from their parts' turns the skinned mesh the wrong way.
@@ -50,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("clip", help="the clip's name (the part after the identity, e.g. Death)")
     parser.add_argument("frames", type=int, nargs="+")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--turns", type=float, default=None,
+                        help="each blob's turn from the centres within this reach (Rigger turns), not the network")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     clips = [s for s in read_animated_file(args.file) if s.name.split("/")[-1] == args.clip]
@@ -64,16 +67,22 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"error: frames {bad} not in 1..{len(seq.vertices) - 1}", file=sys.stderr)
         return 2
-    rigger = Rigger.load(args.model)
+    rigger = Rigger.load(args.model, turns=args.turns)
     verts, faces, labels = seq.vertices, seq.faces, seq.labels
     rig = rigger.rig((verts[0], faces))
     rest = trimesh.Trimesh(verts[0], faces, process=False)
     source = EvalFrame(rest, lambda p: winding_inside(rest, p), skin=SkinParts(list(seq.label_names), labels))
     part = source.part_of(np.asarray(rig.rest_pose().location))
-    print(f"{seq.name}, {len(verts)} frames, {rig.n_blobs} blobs, model {args.model}")
+
+    def rotations(pose) -> np.ndarray:  # (K, 3, 3), blob frame -> object space
+        return quaternion_to_matrix(torch.as_tensor(np.asarray(pose.rotation), dtype=torch.float64)).numpy()
+    rest_r = rotations(rig.rest_pose())
+    print(f"  rest rotations: median {np.median(rotation_angle(rest_r)):.0f}° from the identity")
+    how = "the network's rotations" if args.turns is None else f"turns from the centres within {args.turns}"
+    print(f"{seq.name}, {len(verts)} frames, {rig.n_blobs} blobs, model {args.model}, {how}")
     for t in args.frames:
         pose = rigger.pose_of((verts[t], faces), rig)
-        blob = quaternion_to_matrix(torch.as_tensor(np.asarray(pose.rotation), dtype=torch.float64)).numpy()
+        blob = rotations(pose) @ rest_r.transpose(0, 2, 1)  # each blob's turn from the rest pose
         truth = np.stack([rigid_rotation(verts[0][labels == p], verts[t][labels == p]) for p in part])
         err = rotation_angle(blob @ truth.transpose(0, 2, 1))
         worst = ", ".join(f"{seq.label_names[part[k]]} {err[k]:.0f}°" for k in np.argsort(err)[::-1][:4])

@@ -106,6 +106,25 @@ def blob_skinning(vertices: np.ndarray, rest: Blobs, posed: Blobs, c: float = 1.
     return _blend(p, skinning_weights(p, rest, c), rest, posed).numpy()
 
 
+def centre_turns(rest_x: np.ndarray, posed_x: np.ndarray, reach: float) -> np.ndarray:
+    """Each blob's turn read from the motion of the centres around it: the rotation that best
+    carries the rest centres onto their posed places, each weighted by a Gaussian of its rest
+    distance to the blob (standard deviation ``reach``, normalized units; weighted Kabsch, no
+    reflection). A body that turns as a whole turns every blob with it, whatever the network
+    read for each blob's own rotation; a limb's blobs turn with the limb's centres.
+    Shapes: rest_x (K, 3), posed_x (K, 3) -> (K, 3, 3)"""
+    rest_x, posed_x = np.asarray(rest_x, np.float64), np.asarray(posed_x, np.float64)
+    w = np.exp(-0.5 * (np.linalg.norm(rest_x[:, None] - rest_x[None], axis=-1) / reach) ** 2)  # (K, K)
+    w /= w.sum(1, keepdims=True)
+    a = rest_x[None] - (w @ rest_x)[:, None]  # (K, K, 3): around each blob's weighted centre
+    b = posed_x[None] - (w @ posed_x)[:, None]
+    u, _, vt = np.linalg.svd(np.einsum("kj,kji,kjl->kil", w, a, b))  # (K, 3, 3) each
+    flip = np.sign(np.linalg.det(np.einsum("kji,klj->kil", vt, u)))  # det(V Uᵀ)
+    d = np.ones((len(rest_x), 3))
+    d[:, 2] = np.where(flip == 0, 1.0, flip)
+    return np.einsum("kji,kj,klj->kil", vt, d, u)  # V diag(1, 1, d) Uᵀ
+
+
 def _edge_averaging(n_vertices: int, faces: np.ndarray | None) -> scipy.sparse.csr_matrix | None:
     """Row-normalized adjacency of a triangle mesh (the mean over edge neighbours), (V, V)."""
     if faces is None or len(faces) == 0:

@@ -19,12 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from .blobs import Blobs
 from .checkpoint import load_checkpoint
-from .deform import SurfaceTracker, carry_points, skinning_weights
+from .deform import SurfaceTracker, carry_points, centre_turns, skinning_weights
 from .errors import InputError
-from .geometry import point_winding_number
+from .geometry import point_winding_number, quaternion_to_matrix
 from .meshing import extract_mesh
 from .model import CanorModel
 
@@ -55,6 +56,12 @@ SUPPORT, SUPPORT_KERNEL, SUPPORT_SLOPE = 0.1, 0.1, 400.0
 # blob skinning (docs/experiments/2026-12-14-blob-draws.md). The decoder reads the first draw's
 # samples and features, the density it was trained on.
 BLOB_DRAWS = 4
+# A pose read from a shape (``Rigger.pose_of``) turns each blob by the rotation that carries the
+# centres around it (a Gaussian of this reach, normalized units) onto where they were read
+# (``deform.centre_turns``), not by the network's rotation head: the centres are read well where
+# the rotations are not (a body lying on its side, which the clips rarely show; measured in
+# docs/experiments/2026-12-15-turned-bodies.md). None: the network's rotations.
+CENTRE_TURNS: float | None = None
 
 ShapeInput = trimesh.Trimesh | np.ndarray | tuple
 
@@ -366,17 +373,21 @@ class Rigger:
     """
 
     def __init__(self, model: CanorModel, metadata: dict | None = None, model_id: str = "unsaved",
-                 device: str | torch.device = "cpu", support: float | None = SUPPORT, draws: int = BLOB_DRAWS):
+                 device: str | torch.device = "cpu", support: float | None = SUPPORT, draws: int = BLOB_DRAWS,
+                 turns: float | None = CENTRE_TURNS):
         """``support`` (normalized units): the decoded occupancy is faded out farther than
         this from the source surface carried to the pose by the blobs, outside the posed blobs
         (see ``SUPPORT``); None: the decoder's field as it is. ``draws``: how many draws of
         surface samples a rig's blobs and a read pose average (see ``BLOB_DRAWS``; 1: one draw,
-        the paper's inference)."""
+        the paper's inference). ``turns``: a read pose's rotations from the motion of the centres
+        within about this reach of each blob (see ``CENTRE_TURNS``); None: the network's."""
         if support is not None and not support > 0:
             raise ValueError(f"support must be positive or None (the decoder alone); got {support!r}")
         if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
             raise ValueError(f"draws must be a positive integer; got {draws!r}")
-        self.draws = draws
+        if turns is not None and (isinstance(turns, bool) or not isinstance(turns, (int, float)) or not turns > 0):
+            raise ValueError(f"turns must be a positive reach (normalized units) or None; got {turns!r}")
+        self.draws, self.turns = draws, turns
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.metadata = metadata or {}
@@ -386,14 +397,14 @@ class Rigger:
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu",
-             support: float | None = SUPPORT, draws: int = BLOB_DRAWS) -> Rigger:
+             support: float | None = SUPPORT, draws: int = BLOB_DRAWS, turns: float | None = CENTRE_TURNS) -> Rigger:
         """Load a bundled model by name (``bundled_models()``) or a checkpoint file (CPU by
         default; 'cuda' or 'mps' when asked)."""
         path = resolve_model(path)
         device = resolve_device(device)
         model, metadata = load_checkpoint(path, device)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        return cls(model, metadata, model_id=digest, device=device, support=support, draws=draws)
+        return cls(model, metadata, model_id=digest, device=device, support=support, draws=draws, turns=turns)
 
     @torch.no_grad()
     def rig(self, shape: ShapeInput, seed: int = 0) -> Rig:
@@ -410,7 +421,13 @@ class Rigger:
         """The pose of another shape of the rig's identity (e.g. a later frame), in object
         space, normalized like the rig so that motion is kept."""
         b = self._encode(shape, rig.normalization, seed)[0].to_numpy()
-        return Pose(rig.normalization.to_object(b["x"][0]), b["r"][0])
+        rotation = b["r"][0]
+        if self.turns is not None:
+            rest = rig.blobs.to_numpy()
+            turn = centre_turns(rest["x"][0], b["x"][0], self.turns)  # (K, 3, 3), rest -> read
+            r0 = quaternion_to_matrix(torch.as_tensor(rest["r"][0], dtype=torch.float64)).numpy()
+            rotation = np.roll(Rotation.from_matrix(turn @ r0).as_quat(), 1, axis=-1)  # (x, y, z, w) -> (w, x, y, z)
+        return Pose(rig.normalization.to_object(b["x"][0]), rotation)
 
     def _encode(self, shape: ShapeInput, norm: Normalization, seed: int,
                 first: np.ndarray | None = None) -> tuple[Blobs, np.ndarray, torch.Tensor]:
@@ -596,6 +613,6 @@ class Rigger:
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu", support: float | None = SUPPORT,
-         draws: int = BLOB_DRAWS) -> Rigger:
+         draws: int = BLOB_DRAWS, turns: float | None = CENTRE_TURNS) -> Rigger:
     """Load a bundled model by name, or a checkpoint file, into a ``Rigger`` (see ``Rigger.load``)."""
-    return Rigger.load(path, device, support=support, draws=draws)
+    return Rigger.load(path, device, support=support, draws=draws, turns=turns)

@@ -229,3 +229,28 @@ def test_skinning_weights_can_leave_blobs_out():
     assert w[1].argmax() in (0, 2) and w[2].argmax() == 3
     assert torch.allclose(skinning_weights(points, blobs, active=torch.ones(K, dtype=torch.bool)),
                           skinning_weights(points, blobs))
+
+
+def test_centre_turns_read_a_whole_turn_and_a_limbs_own_turn():
+    """Blob turns from the centres' motion (weighted Kabsch): a rigid turn of every centre is
+    every blob's turn, at any reach; a limb far from the body, turned about its own root, turns
+    its own blobs with it and leaves the body's unturned (a reach shorter than the gap)."""
+    from scipy.spatial.transform import Rotation
+
+    from canor_core.deform import centre_turns
+
+    rng = np.random.default_rng(0)
+    body = rng.uniform(-0.2, 0.2, (8, 3))
+    limb = np.array([0.6, 0.0, 0.0]) + rng.uniform(-0.1, 0.1, (5, 3))
+    rest = np.concatenate([body, limb])
+    whole = Rotation.from_rotvec([0.3, 1.2, -0.5]).as_matrix()
+    for reach in (0.05, 0.2, 5.0):
+        turns = centre_turns(rest, rest @ whole.T + [0.1, -0.2, 0.3], reach)
+        assert np.allclose(turns, whole, atol=1e-9)
+    bend = Rotation.from_rotvec([0.0, 0.0, 1.0]).as_matrix()  # 57° about Z
+    root = np.array([0.5, 0.0, 0.0])
+    posed = np.concatenate([body, root + (limb - root) @ bend.T])
+    turns = centre_turns(rest, posed, 0.06)
+    angle = lambda r: np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))  # noqa: E731
+    assert np.all(angle(turns[8:] @ bend.T) < 1.0) and np.all(angle(turns[:8]) < 1.0)
+    assert np.allclose(np.linalg.det(turns), 1.0)  # rotations, never reflections

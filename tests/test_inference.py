@@ -107,6 +107,36 @@ def test_averaged_draws_steady_the_blobs_across_seeds(rigger, toy_mesh):
         Rigger(rigger.model, draws=0)
 
 
+def test_pose_read_with_centre_turns_turns_each_blob_by_its_centres_motion(rigger, toy_mesh):
+    """With ``turns`` a read pose's rotations are each blob's rest rotation turned by its
+    centres' motion (``centre_turns``): the rig's own shape reads its rest rotations back, the
+    shape turned as a whole reads the rest rotations turned by as much where the network's
+    rotation head does not."""
+    import trimesh
+    from scipy.spatial.transform import Rotation
+
+    from canor_core.geometry import quaternion_to_matrix
+
+    turned = Rigger(rigger.model, model_id=rigger.model_id, turns=0.3)
+    rig = turned.rig(toy_mesh, seed=0)
+    rest_r = quaternion_to_matrix(rig.blobs.r[0].double()).numpy()
+    same = turned.pose_of(toy_mesh, rig, seed=0)
+    assert np.allclose(quaternion_to_matrix(torch.as_tensor(same.rotation)).numpy(), rest_r, atol=1e-4)
+    whole = Rotation.from_rotvec([np.pi / 2, 0.0, 0.0]).as_matrix()  # onto its side
+    centre = toy_mesh.bounding_box.centroid
+    lying = trimesh.Trimesh((toy_mesh.vertices - centre) @ whole.T + centre, toy_mesh.faces, process=False)
+    pose = turned.pose_of(lying, rig, seed=0)
+    read = quaternion_to_matrix(torch.as_tensor(pose.rotation)).numpy() @ rest_r.transpose(0, 2, 1)  # (K, 3, 3)
+    network = rigger.pose_of(lying, rig, seed=0)
+    by_network = quaternion_to_matrix(torch.as_tensor(network.rotation)).numpy() @ rest_r.transpose(0, 2, 1)
+    angle = lambda r: np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))  # noqa: E731
+    err = np.median(angle(read @ whole.T))  # measured 4.5° (the network's own: 90°)
+    assert err < 15.0 and err < 0.5 * np.median(angle(by_network @ whole.T))
+    assert np.allclose(pose.location, network.location)  # the centres are the network's either way
+    with pytest.raises(ValueError, match="turns"):
+        Rigger(rigger.model, turns=0.0)
+
+
 def test_rig_survives_a_json_round_trip(rigger, toy_mesh):
     rig = rigger.rig(toy_mesh)
     again = Rig.from_dict(json.loads(json.dumps(rig.to_dict())))

@@ -251,7 +251,8 @@ def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | N
     return {"sequences": rows, "mean": mean_rows(rows), "protocol": {
         "source": "frame 0", "targets": f"later frames (at most {max_targets})" if max_targets else "all later frames",
         "iou_points": IOU_POINTS, "iou_cube": "[-1, 1]^3 normalized", "chamfer_points": CHAMFER_POINTS,
-        "mesh_resolution": resolution, "support": rigger.support, "blob_draws": rigger.draws}}
+        "mesh_resolution": resolution, "support": rigger.support, "blob_draws": rigger.draws,
+        **({"centre_turns": rigger.turns} if rigger.turns is not None else {})}}
 
 
 def mean_rows(rows: dict[str, dict]) -> dict[str, dict[str, float]]:
