@@ -8,8 +8,8 @@ edits of its blobs, bakes them onto the mesh (keep-my-mesh mode, PC2 + Mesh Cach
 and writes into ``--out``. The edits are what an animator would make: for a humanoid (the
 ``characters`` model, or ``--edits humanoid``) an arm raised, a knee bent and the head
 turned, each a rotation of the blobs on that limb about its joint; for a four-legged animal
-(the ``animals`` and ``quadruped`` models, or ``--edits quadruped``) a front leg raised, the
-head turned and a hind leg swung back, the same way; for other shapes (``--edits generic``)
+(the ``quadruped`` model, or ``--edits quadruped``) a front leg raised, the head turned and a
+hind leg swung back, the same way; for other shapes (``--edits generic``)
 the lowest blob lifted, the highest turned, the most central one scaled up. Written:
 
 * ``<mesh>_canor.blend``: the rig, its keyframes and the baked animation (open it in Blender);
@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 
 KEYFRAMES = (1, 9, 17, 25)  # rest, then one edit per keyframe
-AUTO_EDITS = {"characters": "humanoid", "animals": "quadruped", "quadruped": "quadruped"}  # --edits auto
+# --edits auto. The bundled `animals` model keeps generic edits: its blobs lie on the mid-plane, so
+# no blob sits on one leg (docs/experiments/2026-12-15-stag-legs.md); `--edits quadruped` for one whose do.
+AUTO_EDITS = {"characters": "humanoid", "quadruped": "quadruped"}
 
 
 @dataclass
@@ -292,7 +294,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-render", action="store_true", help="skip the PNG strip")
     parser.add_argument("--edits", choices=("auto", "humanoid", "quadruped", "generic"), default="auto",
                         help="which edits to keyframe (auto: humanoid for the characters model, quadruped for "
-                             "the animals and quadruped models, else generic)")
+                             "the quadruped model, else generic)")
     parser.add_argument("--armature", action="store_true",
                         help="also convert the rig into an armature, render it and export a .glb")
     args = parser.parse_args(argv)

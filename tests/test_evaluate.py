@@ -59,3 +59,16 @@ def test_skin_parts_name_the_dominant_bone_of_the_nearest_weighted_vertex():
     assert frame.part_of(points).tolist() == [1, 0, 0]
     with pytest.raises(ValueError, match="no ground-truth parts"):
         EvalFrame(box, frame.inside).part_of(points)
+
+
+def test_a_runs_validation_split_is_built_like_its_test_split_from_other_identities():
+    """run_test_sequences(split="val") gives the validation identities' sequences (to choose an
+    inference setting by), built as the test split is; nothing else is a split."""
+    from training.evaluate import run_test_sequences
+
+    tc = {"category": "laptop", "n_identities": 5, "sequences_per_identity": 1, "max_frames": 2}
+    test, val = (run_test_sequences(tc, split=s) for s in ("test", "val"))
+    assert [s.name for s in test] == ["laptop/id004/seq0"] and [s.name for s in val] == ["laptop/id003/seq0"]
+    assert len(val[0].frames) == 2 and val[0].frames[0].parts is not None
+    with pytest.raises(ValueError, match="split"):
+        run_test_sequences(tc, split="train")

@@ -105,12 +105,13 @@ class EvalSequence:
 
 def procedural_test_sequences(category: str, n_identities: int, sequences_per_identity: int | None = None,
                               max_frames: int | None = None, mesh_res: int = 128,
-                              limit: int | None = None) -> list[EvalSequence]:
+                              limit: int | None = None, split: str = "test") -> list[EvalSequence]:
     """The test split of a procedural category: the five longest sequences of the held-out
-    test identities (``procedural.longest_test_sequences``); only the first ``limit`` are built."""
+    test identities (``procedural.longest_test_sequences``); only the first ``limit`` are built.
+    ``split`` "val": the same of the validation identities."""
     cat = CATEGORIES[category]
     out = []
-    pairs = longest_test_sequences(category, split_identities(n_identities)["test"], sequences_per_identity)
+    pairs = longest_test_sequences(category, split_identities(n_identities)[split], sequences_per_identity)
     for identity, seq in pairs[:limit]:
         n = cat.sequence_spec(identity, seq).n_frames
         n = min(n, max_frames) if max_frames else n
@@ -135,17 +136,18 @@ def procedural_identity_frames(category: str, n_identities: int, mesh_res: int =
 
 
 def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max_frames: int | None = None,
-                        log=print, test_clips: int | None = None, seen_test: bool = True) -> list[EvalSequence]:
+                        log=print, test_clips: int | None = None, seen_test: bool = True,
+                        split: str = "test") -> list[EvalSequence]:
     """The test split of a real category folder (see ``training.data.split_mesh_sequences``):
     the meshes only, no training pools; with ``seen_test`` off only the held-out identities'
-    files are read."""
+    files are read. ``split`` "val": the validation clips instead (every file is read)."""
     from .data import split_mesh_sequences
     from .mesh_io import iter_category
     meshes = list(iter_category(data_dir, frame_step, max_frames, log=log,
-                                identities=None if seen_test else set(test_identities)))
+                                identities=None if seen_test or split != "test" else set(test_identities)))
     splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test, need_train=False)
     out = []
-    for seq in splits["test"]:
+    for seq in splits[split]:
         skin = SkinParts(list(seq.label_names), seq.labels) if seq.labels is not None else None
         frames = [seq.frame(t) for t in range(seq.n_frames)]
         out.append(EvalSequence(seq.name, [EvalFrame(m, lambda p, m=m: winding_inside(m, p), skin=skin)
@@ -153,16 +155,20 @@ def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max
     return out
 
 
-def run_test_sequences(train_config: dict, log=print, limit: int | None = None) -> list[EvalSequence]:
+def run_test_sequences(train_config: dict, log=print, limit: int | None = None,
+                       split: str = "test") -> list[EvalSequence]:
     """The held-out test split of a training run, from its ``TrainConfig`` as a dict (what a
-    checkpoint's metadata records under "train_config"); its first ``limit`` sequences."""
+    checkpoint's metadata records under "train_config"); its first ``limit`` sequences.
+    ``split`` "val": its validation sequences, built the same way (to choose by, unlike test)."""
+    if split not in ("test", "val"):
+        raise ValueError(f"split must be 'test' or 'val'; got {split!r}")
     tc = train_config
     if tc.get("data_dir"):
         return mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
                                    tc.get("max_frames"), log=log, test_clips=tc.get("test_clips"),
-                                   seen_test=tc.get("test_seen_clips", True))[:limit]
+                                   seen_test=tc.get("test_seen_clips", True), split=split)[:limit]
     return procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
-                                     tc.get("max_frames"), limit=limit)
+                                     tc.get("max_frames"), limit=limit, split=split)
 
 
 def _scores(pred_inside: np.ndarray, pred_surface: np.ndarray, true_inside: np.ndarray,
