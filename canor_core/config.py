@@ -50,6 +50,10 @@ class CanorConfig:
     # and the local path reads each neighbour's normal and the query's signed distance to its
     # tangent plane, so the decoder need not infer the surface's side from point spacing.
     point_normals: bool = False
+    # Deviation from the paper (False = γ of the attended points' positions): each blob's
+    # rotation head reads γ of the attended points relative to the blob's attention centroid,
+    # W · γ(P − centroid), so a part read at a new place (a body lying down) reads as it did.
+    relative_rotation: bool = False
 
     def __post_init__(self) -> None:
         positive = ("n_blobs", "dim", "n_heads", "n_points", "encoder_blocks", "knn",
@@ -75,6 +79,8 @@ class CanorConfig:
             raise ConfigError(f"augment_freqs must be None or an integer >= 0, got {self.augment_freqs!r}")
         if not isinstance(self.point_normals, bool):
             raise ConfigError(f"point_normals must be true or false, got {self.point_normals!r}")
+        if not isinstance(self.relative_rotation, bool):
+            raise ConfigError(f"relative_rotation must be true or false, got {self.relative_rotation!r}")
         if self.knn > self.n_points:
             raise ConfigError(f"knn ({self.knn}) cannot exceed n_points ({self.n_points})")
 

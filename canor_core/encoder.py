@@ -68,7 +68,11 @@ class Encoder(nn.Module):
 
         centroid = W @ points  # (B, K, 3)
         x = centroid + cfg.init_radius * torch.tanh(self.head_x(f_pose))  # (B, K, 3)
-        r = F.normalize(self.head_r(f_pose) + self.identity_q, dim=-1)  # (B, K, 4)
+        f_rot = f_pose
+        if cfg.relative_rotation:  # γ of the attended points about the centroid, (B, K, E)
+            f_rot = torch.einsum("bkn,bkne->bke", W,
+                                 positional_encoding(points[:, None] - centroid[:, :, None], cfg.pe_freqs))
+        r = F.normalize(self.head_r(f_rot) + self.identity_q, dim=-1)  # (B, K, 4)
         s = cfg.init_radius * torch.exp(3.0 * torch.tanh(self.head_s(f_id) / 3.0))  # (B, K, S)
         o = torch.sigmoid(self.head_o(f_id)).squeeze(-1)  # (B, K)
         f = self.head_f(f_id)  # (B, K, C)

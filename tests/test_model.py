@@ -222,3 +222,32 @@ def test_turn_term_is_zero_for_blobs_that_turn_with_the_body_and_grows_with_the_
     turn_consistency_loss(upright.with_pose(x_turned, student), upright, turn, centre, 0.12).backward()
     stepped = torch.nn.functional.normalize(student.detach() - 0.1 * student.grad, dim=-1)
     assert turn_consistency_loss(upright.with_pose(x_turned, stepped), upright, turn, centre, 0.12) < wrong
+
+
+def test_relative_rotation_reads_the_attended_points_about_their_centroid():
+    """With relative_rotation the rotation head reads W · γ(P − centroid) (checked against the
+    head applied by hand to it); off, the same weights read the paper's W · γ(P) and turn the
+    blobs otherwise; checkpoints written before the field read as off."""
+    from canor_core import PRESETS
+    from canor_core.config import CanorConfig
+    from canor_core.geometry import positional_encoding
+
+    cfg = PRESETS["test"].replace(relative_rotation=True)
+    torch.manual_seed(0)
+    model = CanorModel(cfg).eval()
+    torch.nn.init.normal_(model.encoder.head_r[-1].weight, std=0.5)  # a head that turns (zero at init)
+    points = torch.rand(1, cfg.n_points, 3) - 0.5
+    with torch.no_grad():
+        out = model.encoder(points)
+        W, centroid = out["attention"], out["attention"] @ points
+        by_hand = torch.einsum("bkn,bkne->bke", W, positional_encoding(points[:, None] - centroid[:, :, None],
+                                                                      cfg.pe_freqs))
+        r = torch.nn.functional.normalize(model.encoder.head_r(by_hand) + model.encoder.identity_q, dim=-1)
+        assert torch.allclose(out["blobs"].r, r, atol=1e-5)
+        paper = CanorModel(PRESETS["test"]).eval()
+        paper.load_state_dict(model.state_dict())
+        assert not torch.allclose(paper.encoder(points)["blobs"].r, r, atol=1e-3)
+    old = {k: v for k, v in PRESETS["test"].to_dict().items() if k != "relative_rotation"}
+    assert CanorConfig.from_dict(old).relative_rotation is False
+    with pytest.raises(ValueError, match="relative_rotation"):
+        PRESETS["test"].replace(relative_rotation=1)

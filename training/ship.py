@@ -194,6 +194,10 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
                    "local path reads each neighbour's normal and the query's signed distance to its tangent plane; "
                    "the mesh's faces must be wound consistently; ablation in "
                    "docs/experiments/2026-12-14-normals.md)")
+    if model_config.get("relative_rotation"):
+        out.append("a rotation head that reads the attended points about their centroid (`relative_rotation`: "
+                   "W · γ(P − centroid), so a part read at a new place reads as it did; "
+                   "docs/experiments/2026-12-15-turned-bodies.md)")
     if (train_config or {}).get("lambda_cover"):
         out.append(f"the voxel-weight regularizer also at the training queries (`lambda_cover` = "
                    f"{train_config['lambda_cover']}: the blob kernels must match the occupancy near the surface, "
