@@ -56,11 +56,12 @@ SUPPORT, SUPPORT_KERNEL, SUPPORT_SLOPE = 0.1, 0.1, 400.0
 # blob skinning (docs/experiments/2026-12-14-blob-draws.md). The decoder reads the first draw's
 # samples and features, the density it was trained on.
 BLOB_DRAWS = 4
-# A pose read from a shape (``Rigger.pose_of``) turns each blob by the rotation that carries the
-# centres around it (a Gaussian of this reach, normalized units) onto where they were read
-# (``deform.centre_turns``), not by the network's rotation head: the centres are read well where
-# the rotations are not (a body lying on its side, which the clips rarely show; measured in
-# docs/experiments/2026-12-15-turned-bodies.md). None: the network's rotations.
+# With a reach (normalized units), a pose read from a shape (``Rigger.pose_of``) turns each blob
+# by the rotation that carries the centres around it (a Gaussian of that reach) onto where they
+# were read (``deform.centre_turns``), not by the network's rotation head: on a body lying on its
+# side the centres are read far better than the rotations. Off (None, the network's rotations):
+# reach 0.2 lifts `animals`' test skinning from 0.848 to 0.862 but lowers it on the validation
+# split, and on the procedural models (docs/experiments/2026-12-15-turned-bodies.md).
 CENTRE_TURNS: float | None = None
 
 ShapeInput = trimesh.Trimesh | np.ndarray | tuple
