@@ -26,6 +26,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
+from canor_core.deform import kabsch  # noqa: E402
 from canor_core.geometry import quaternion_to_matrix  # noqa: E402
 from training.evaluate import EvalFrame, SkinParts  # noqa: E402
 from training.geometry import winding_inside  # noqa: E402
@@ -34,9 +35,7 @@ from training.mesh_io import read_animated_file  # noqa: E402
 
 def rigid_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The rotation R minimizing |R (a - ā) - (b - b̄)| (Kabsch). Shapes: (N, 3), (N, 3) -> (3, 3)"""
-    u, _, vt = np.linalg.svd((a - a.mean(0)).T @ (b - b.mean(0)))
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return kabsch(a[None], b[None], np.ones((1, len(a))))[0]
 
 
 def rotation_angle(r: np.ndarray) -> np.ndarray:

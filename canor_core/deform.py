@@ -106,6 +106,19 @@ def blob_skinning(vertices: np.ndarray, rest: Blobs, posed: Blobs, c: float = 1.
     return _blend(p, skinning_weights(p, rest, c), rest, posed).numpy()
 
 
+def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Batched weighted Kabsch: per set, the rotation R (no reflection) minimizing
+    Σ w |R (a - ā) - (b - b̄)|², the means weighted by w. Shapes: (S, N, 3), (S, N, 3), (S, N) -> (S, 3, 3)"""
+    w = w / w.sum(1, keepdims=True)
+    a = a - np.einsum("sn,sni->si", w, a)[:, None]
+    b = b - np.einsum("sn,sni->si", w, b)[:, None]
+    u, _, vt = np.linalg.svd(np.einsum("sn,sni,snl->sil", w, a, b))  # (S, 3, 3) each
+    flip = np.sign(np.linalg.det(np.einsum("sji,slj->sil", vt, u)))  # det(V Uᵀ)
+    d = np.ones((len(a), 3))
+    d[:, 2] = np.where(flip == 0, 1.0, flip)
+    return np.einsum("sji,sj,slj->sil", vt, d, u)  # V diag(1, 1, d) Uᵀ
+
+
 def centre_turns(rest_x: np.ndarray, posed_x: np.ndarray, reach: float) -> np.ndarray:
     """Each blob's turn read from the motion of the centres around it: the rotation that best
     carries the rest centres onto their posed places, each weighted by a Gaussian of its rest
@@ -115,14 +128,8 @@ def centre_turns(rest_x: np.ndarray, posed_x: np.ndarray, reach: float) -> np.nd
     Shapes: rest_x (K, 3), posed_x (K, 3) -> (K, 3, 3)"""
     rest_x, posed_x = np.asarray(rest_x, np.float64), np.asarray(posed_x, np.float64)
     w = np.exp(-0.5 * (np.linalg.norm(rest_x[:, None] - rest_x[None], axis=-1) / reach) ** 2)  # (K, K)
-    w /= w.sum(1, keepdims=True)
-    a = rest_x[None] - (w @ rest_x)[:, None]  # (K, K, 3): around each blob's weighted centre
-    b = posed_x[None] - (w @ posed_x)[:, None]
-    u, _, vt = np.linalg.svd(np.einsum("kj,kji,kjl->kil", w, a, b))  # (K, 3, 3) each
-    flip = np.sign(np.linalg.det(np.einsum("kji,klj->kil", vt, u)))  # det(V Uᵀ)
-    d = np.ones((len(rest_x), 3))
-    d[:, 2] = np.where(flip == 0, 1.0, flip)
-    return np.einsum("kji,kj,klj->kil", vt, d, u)  # V diag(1, 1, d) Uᵀ
+    K = len(rest_x)
+    return kabsch(np.broadcast_to(rest_x, (K, K, 3)), np.broadcast_to(posed_x, (K, K, 3)), w)
 
 
 def _edge_averaging(n_vertices: int, faces: np.ndarray | None) -> scipy.sparse.csr_matrix | None:

@@ -288,7 +288,7 @@ class PairSampler:
                 a = np.diag(stretch_factors(out["source"][-1][:, :3], self.stretch, rng))
                 for key in ("source", "target"):
                     out[key][-1] = map_samples(out[key][-1], a)
-                out["queries"][-1] = out["queries"][-1] @ a.T
+                out["queries"][-1] = map_samples(out["queries"][-1], a)
                 out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], a, np.zeros(3), *self.grid)
             if self.turn:
                 r, c = np.eye(3), np.zeros(3)
@@ -297,7 +297,7 @@ class PairSampler:
                     pts = out["target"][-1][:, :3]
                     c = 0.5 * (pts.min(0) + pts.max(0))
                     out["target"][-1] = map_samples(out["target"][-1], r, c)
-                    out["queries"][-1] = (out["queries"][-1] - c) @ r.T + c
+                    out["queries"][-1] = map_samples(out["queries"][-1], r, c)
                     out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], r, c, *self.grid)
                 out.setdefault("turn", []).append(r)  # the identity for a pair left upright
                 out.setdefault("turn_centre", []).append(c)
@@ -322,8 +322,8 @@ def random_rotation(max_degrees: float, rng: np.random.Generator) -> np.ndarray:
 
 
 def map_samples(samples: np.ndarray, a: np.ndarray, centre: np.ndarray | None = None) -> np.ndarray:
-    """Surface samples under the linear map ``a`` about ``centre`` (default the origin): points
-    (p - c) a^T + c, unit normals (if any) by the inverse transpose, renormalized.
+    """Surface samples (or bare points) under the linear map ``a`` about ``centre`` (default the
+    origin): points (p - c) a^T + c, unit normals (if any) by the inverse transpose, renormalized.
     Shapes: (N, 3 or 6), (3, 3), (3,)"""
     c = np.zeros(3) if centre is None else centre
     out = samples.copy()
