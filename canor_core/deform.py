@@ -95,6 +95,19 @@ def _blend(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blob
     return carry_points(points[None], weights[None], rest, posed)[0]
 
 
+def blend_spread(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs,
+                 blended: torch.Tensor) -> torch.Tensor:
+    """How far the blobs that carry each point disagree on where it goes: the weighted
+    root-mean-square distance of each blob's placement of the point from the blend. Zero where
+    one blob carries a point or its blobs move rigidly together (skinning is exact there).
+
+    Shapes: points (V, 3), weights (V, K), rest / posed (1, K), blended (V, 3) -> (V,)
+    """
+    A, x0, x1 = _blob_motions(rest.to(points), posed.to(points))
+    moved = torch.einsum("kij,vkj->vki", A[0], points[:, None] - x0[0]) + x1[0]  # (V, K, 3)
+    return (weights * ((moved - blended[:, None]) ** 2).sum(-1)).sum(-1).sqrt()
+
+
 def blob_skinning(vertices: np.ndarray, rest: Blobs, posed: Blobs, c: float = 1.0) -> np.ndarray:
     """Move points with the blobs' motions blended by normalized rest kernel weights:
     p' = Σ_j w̄_j (R'_j diag(σ_j) R_jᵀ (p − x_j) + x'_j).
@@ -178,13 +191,19 @@ class SurfaceTracker:
     vertex: the pull fades with the rest pull's length, to nothing at ``rest_tolerance``
     (normalized units; the default is the reach of two steps of 0.02; None: no fading).
 
+    With ``blend_tolerance`` the pull is also trusted only where skinning is a guess: where
+    the blobs that carry a vertex move it to different places (a joint, a part its blobs share
+    with a neighbour). Where they agree, skinning is exact up to the blobs' own motion, and
+    the pull fades with their spread (the weighted root-mean-square distance of the blobs'
+    placements from the blend), to nothing at zero spread, fully trusted from ``blend_tolerance``.
+
     Shapes: rest_vertices (V, 3) normalized space, faces (F, 3) or None.
     """
 
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray | None, rest: Blobs, c: float = 1.0,
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
                  spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
-                 rest_tolerance: float | None = 0.04):
+                 rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
         # Vertices at one position (split normals, UV seams, loose pieces that touch: what glTF
@@ -206,6 +225,9 @@ class SurfaceTracker:
         if rest_tolerance is not None and not rest_tolerance > 0:
             raise ValueError(f"rest_tolerance must be positive or None (no fading); got {rest_tolerance!r}")
         self.rest_tolerance = rest_tolerance
+        if blend_tolerance is not None and not blend_tolerance > 0:
+            raise ValueError(f"blend_tolerance must be positive or None (no gate); got {blend_tolerance!r}")
+        self.blend_tolerance = blend_tolerance
         W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) welded points the decoder is asked at; None: all
@@ -318,6 +340,11 @@ class SurfaceTracker:
                     # nothing where it missed by ``rest_tolerance`` (the pull's reach, 2 steps).
                     err = self.rest_pull.norm(dim=-1, keepdim=True)  # (S, 1)
                     pull = pull * (1.0 - err / self.rest_tolerance).clamp(min=0.0)
+            if self.blend_tolerance is not None:
+                pts = self.points if self.queried is None else self.points[self.queried]
+                w = self.weights if self.queried is None else self.weights[self.queried]
+                pull = pull * (blend_spread(pts, w, self.rest, posed.detach().to("cpu"), start)
+                               / self.blend_tolerance).clamp(max=1.0)[:, None]
             correction = torch.from_numpy(np.ascontiguousarray(self._spread(pull), np.float32))
             if self.rest_pull is not None and self.motion_scale:
                 # Only where the blobs moved the mesh: elsewhere the pose did not change the

@@ -6,7 +6,7 @@ import torch
 import trimesh
 
 from canor_core import Blobs, InputError, Rigger, bundled_models, save_checkpoint
-from canor_core.deform import SurfaceTracker, blob_skinning, skinning_weights
+from canor_core.deform import SurfaceTracker, blend_spread, blob_skinning, skinning_weights
 from canor_core.inference import resolve_model
 from training.toy import toy_pose_mesh
 
@@ -81,6 +81,57 @@ def test_tracking_trusts_the_decoder_only_where_it_reproduced_the_rest_surface()
     assert np.allclose(gated[sure], 0.28, atol=2e-3) and np.allclose(ungated[sure], 0.28, atol=2e-3)
     assert np.allclose(gated[unsure], 0.25, atol=1e-4)  # skinned: the decoder did not know this half
     assert (ungated[unsure] < 0.245).all()  # ungated, its rest error pulled them in, against the swelling
+
+
+def two_blobs(right_shift=(0.0, 0.0, 0.0), s=0.1) -> Blobs:
+    x = torch.tensor([[[-0.2, 0.0, 0.0], [0.2, 0.0, 0.0]]]) + torch.tensor([[0.0, 0.0, 0.0], list(right_shift)])
+    return Blobs(x=x, r=torch.tensor([[[1.0, 0, 0, 0]] * 2]), s=torch.full((1, 2, 1), s),
+                 o=torch.ones(1, 2), f=torch.zeros(1, 2, 4))
+
+
+def test_blend_spread_is_zero_where_the_blobs_agree_and_grows_at_a_joint():
+    points = torch.tensor([[-0.4, 0.0, 0.0], [0.0, 0.0, 0.0], [0.4, 0.0, 0.0]])
+    rest = two_blobs()
+    w = skinning_weights(points, rest)
+    together = Blobs(x=rest.x + torch.tensor([0.1, 0.2, -0.3]), r=rest.r, s=rest.s, o=rest.o, f=rest.f)
+    for posed in (rest, together):  # at rest, and moved as one: every blob puts a point in one place
+        blended = blob_skinning(points.numpy(), rest, posed)
+        assert torch.allclose(blend_spread(points, w, rest, posed, torch.as_tensor(blended, dtype=torch.float32)),
+                              torch.zeros(3), atol=1e-5)
+    bent = two_blobs(right_shift=(0.0, 0.0, 0.1))  # the right blob lifted 0.1: the middle is a joint
+    blended = torch.as_tensor(blob_skinning(points.numpy(), rest, bent), dtype=torch.float32)
+    spread = blend_spread(points, w, rest, bent, blended)
+    assert spread[1] == pytest.approx(0.05, abs=1e-4)  # two blobs, half and half, 0.1 apart: 0.1 sqrt(1/4)
+    assert spread[0] < 1e-4 and spread[2] < 1e-4  # each end follows one blob
+
+
+def test_blend_gate_keeps_skinning_where_one_blob_carries_the_mesh():
+    """With ``blend_tolerance`` the decoder's pull is applied where skinning blends blobs
+    that disagree (the joint of a bent rod) and not where one blob carries the mesh rigidly
+    (its two ends): there skinning is exact up to the blob's motion."""
+    rod = trimesh.creation.cylinder(radius=0.1, height=0.8, sections=24,
+                                    transform=trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    rod = rod.subdivide().subdivide()
+    rest, bent = two_blobs(), two_blobs(right_shift=(0.0, 0.0, 0.1))
+
+    def field(p):  # the bent rod 0.02 thicker: it pulls every vertex out by 0.02
+        lift = 0.1 * skinning_weights(torch.nn.functional.pad(p[:, :1], (0, 2)), rest)[:, 1]
+        return 20.0 * (0.12 - torch.stack([p[:, 1], p[:, 2] - lift], -1).norm(dim=-1))
+
+    for bad in (0.0, -0.01):
+        with pytest.raises(ValueError, match="blend_tolerance"):
+            SurfaceTracker(rod.vertices, rod.faces, rest, blend_tolerance=bad)
+    skinned = blob_skinning(rod.vertices, rest, bent)
+    moved = {}
+    for tol in (None, 0.02):
+        track = SurfaceTracker(rod.vertices, rod.faces, rest, iterations=2, smoothing=0, blend_tolerance=tol)
+        moved[tol] = np.linalg.norm(track(bent, field) - skinned, axis=1)
+    side = np.linalg.norm(rod.vertices[:, 1:], axis=1) > 0.099  # not the end caps
+    ends, joint = side & (np.abs(rod.vertices[:, 0]) > 0.35), side & (np.abs(rod.vertices[:, 0]) < 0.03)
+    assert ends.sum() > 20 and joint.sum() > 20
+    assert (moved[None][ends | joint] > 0.008).all()  # ungated, the whole rod thickens
+    assert moved[0.02][ends].max() < 1e-3  # gated, they stay skinned
+    assert np.allclose(moved[0.02][joint], moved[None][joint], atol=1e-4)  # the joint is tracked as before
 
 
 def test_fold_guard_falls_back_to_skinning_only_where_the_correction_folds():

@@ -86,6 +86,22 @@ def test_pair_sampler_batches_and_rejects_oversized_requests():
         PairSampler([seq], n_points=1000, n_queries=200)
 
 
+def test_pair_sampler_gives_mixed_in_sequences_their_share_of_the_pairs():
+    from training.data import PairSampler
+    spec = SampleSpec(n_surface=300, n_uniform=300, n_near=300, mesh_res=64)
+    own = [procedural_sequence("fish", i, 0, spec, max_frames=f) for i, f in ((0, 2), (1, 4))]
+    other = procedural_sequence("laptop", 0, 0, spec, max_frames=3)
+    plain = PairSampler(own + [other], n_points=128, n_queries=200)
+    assert np.allclose(plain.weights, np.array([2, 4, 3]) / 9)  # by frames, all alike
+    mixed = PairSampler(own + [other], n_points=128, n_queries=200, mixed=1, mix_share=0.2)
+    assert np.allclose(mixed.weights, [0.8 / 3, 1.6 / 3, 0.2])  # the mixed-in share, the rest by frames
+    seen = np.random.default_rng(0).choice(3, 20000, p=mixed.weights)
+    assert abs((seen == 2).mean() - 0.2) < 0.02
+    for bad in ({"mixed": 3}, {"mixed": -1}, {"mixed": 1, "mix_share": 1.0}, {"mixed": 1, "mix_share": 0.0}):
+        with pytest.raises(ValueError, match="mix"):
+            PairSampler(own + [other], n_points=128, n_queries=200, **bad)
+
+
 @pytest.mark.parametrize("name,t", [("quadruped", 8), ("fish", 6), ("laptop", 10)])
 def test_parts_carry_the_shape_with_them(name, t):
     """Points inside a part at frame 0, carried by their nearest part's rigid frame, are

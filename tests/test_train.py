@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from training.train import TrainConfig, alpha_ns, build_config, main, parse_overrides, train
+from training.train import TrainConfig, alpha_ns, build_config, load_data, main, parse_overrides, train
 
 ROOT = Path(__file__).resolve().parent.parent
+FOX = ROOT.parent / "shared" / "data" / "quaternius" / "animals" / "Fox.glb"
 
 
 def small(tmp_path, cache, **changes) -> TrainConfig:
@@ -123,3 +124,25 @@ def test_turn_term_trains_with_turned_pairs_and_needs_them(tmp_path, cache):
     assert all(np.isfinite(turn)) and max(turn) > 0
     with pytest.raises(ValueError, match="lambda_turn needs turned pairs"):
         train(small(tmp_path / "b", cache, lambda_turn=1.0), log=lambda *a: None)
+
+
+@pytest.mark.skipif(not FOX.exists(), reason="shared data not present")
+def test_mixed_procedural_identities_join_only_the_real_training_pairs(tmp_path, cache):
+    """mix_category: the train identities of a procedural category join a real folder's
+    training sequences (validation and test stay real) and the run trains on both."""
+    from canor_core.errors import ConfigError
+
+    folder = tmp_path / "animals"
+    folder.mkdir()
+    (folder / "Fox.glb").symlink_to(FOX)
+    cfg = small(tmp_path, cache, data_dir=str(folder), frame_step=8, max_frames=3, mix_category="fish",
+                mix_identities=5, mix_share=0.5, steps=4, ckpt_every=4, eval_every=4)
+    data = load_data(cfg, log=lambda *a: None)
+    fish = [s.name for s in data.splits["train"] if s.name.startswith("fish/")]
+    assert data.mixed == len(fish) > 0 and [s.name for s in data.splits["train"][-data.mixed:]] == fish
+    assert all(s.name.startswith("Fox/") for split in ("val", "test") for s in data.splits[split])
+    assert any(s.name.startswith("Fox/") for s in data.splits["train"])
+    assert train(cfg, log=lambda *a: None)["step"] == 4
+    for bad in ({"data_dir": None}, {"mix_share": 1.0}):
+        with pytest.raises(ConfigError, match="mix"):
+            load_data(small(tmp_path, cache, **{"data_dir": str(folder), "mix_category": "fish", **bad}))

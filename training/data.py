@@ -177,6 +177,7 @@ class CategoryData:
 
     category: str
     splits: dict[str, list[SequenceSamples]]
+    mixed: int = 0  # the last `mixed` training sequences are another category's (TrainConfig.mix_category)
 
     def summary(self) -> dict:
         return {split: {"sequences": len(seqs), "frames": int(sum(s.n_frames for s in seqs)),
@@ -233,9 +234,13 @@ class PairSampler:
     """
 
     def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0,
-                 stretch: float = 0.0, turn: float = 0.0, turn_share: float = 0.5,
+                 mixed: int = 0, mix_share: float = 0.25, stretch: float = 0.0, turn: float = 0.0,
+                 turn_share: float = 0.5,
                  grid: tuple[int, float] = (SampleSpec.grid_res, SampleSpec.half_extent)):
-        """``stretch`` > 0: each pair is stretched along x, y and z by factors drawn from
+        """Pairs are drawn from the sequences in proportion to their frames; with ``mixed`` > 0
+        the last ``mixed`` sequences (another category's, mixed in) make up a share
+        ``mix_share`` of the pairs, the others the rest, each group in proportion to its frames.
+        ``stretch`` > 0: each pair is stretched along x, y and z by factors drawn from
         [1 - stretch, 1 + stretch] (source and target alike: one new identity in two poses), then
         scaled so that the source's longest side is kept, as inference normalizes it
         (see ``stretch_factors``). ``turn`` > 0 (degrees): a share ``turn_share`` of the pairs
@@ -259,7 +264,16 @@ class PairSampler:
                              "a frame keeps; lower them or preprocess with a larger SampleSpec")
         self.sequences = list(sequences)
         self.n_points, self.n_queries = n_points, n_queries
+        if not 0 <= mixed < len(self.sequences):
+            raise ValueError(f"{mixed} mixed-in sequences of {len(self.sequences)}: some must be the category's own")
+        if mixed and not 0.0 < mix_share < 1.0:
+            raise ValueError(f"mix_share must be in (0, 1); got {mix_share!r}")
         weights = np.array([s.n_frames for s in self.sequences], dtype=np.float64)
+        own = len(weights) - mixed
+        weights[:own] /= weights[:own].sum()
+        if mixed:
+            weights[:own] *= 1.0 - mix_share
+            weights[own:] *= mix_share / weights[own:].sum()
         self.weights = weights / weights.sum()
         self.rng = np.random.default_rng(seed)
         self.stretch, self.turn, self.turn_share, self.grid = stretch, turn, turn_share, grid

@@ -252,6 +252,10 @@ def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict
               if cfg.get("data_dir") else
               f"procedural `{cfg['category']}` (training/procedural.py): {cfg['n_identities']} identities from "
               f"seeded generators (identity i is seeded by crc32 of the category and i; split by identity)")
+    if cfg.get("mix_category"):
+        source += (f"; mixed into the training pairs (a deviation, {cfg['mix_share']:.0%} of them): the train "
+                   f"identities of {cfg['mix_identities']} procedural `{cfg['mix_category']}` identities "
+                   f"(validation and test are the real data only)")
     op = sanity["opacity"]
     drift = sanity.get("anchor_drift")
     anchored_to = ("its nearest ground-truth part, carried rigidly with the part's frame"

@@ -50,6 +50,12 @@ class TrainConfig:
     test_clips: int | None = None  # real data: a held-out identity's longest clips tested (None: all)
     test_seen_clips: bool = True  # real data: every other identity's longest clip is also tested
     n_identities: int = 20  # identities generated; split 80/10/10 by identity
+    # Procedural identities mixed into real data's training pairs (a deviation; None = off): the
+    # train identities of this procedural category (of mix_identities generated) join data_dir's
+    # training sequences and make up a share mix_share of the pairs; validation and test stay real.
+    mix_category: str | None = None
+    mix_identities: int = 20
+    mix_share: float = 0.25
     sequences_per_identity: int | None = None  # default: the category's own count
     max_frames: int | None = 24  # frames kept per sequence (None: all)
     cache_dir: str = "runs/cache"  # preprocessed sample pools; a second run costs no preprocessing
@@ -272,10 +278,23 @@ def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) ->
 
 def load_data(cfg: TrainConfig, log=print) -> CategoryData:
     spec = SampleSpec(normals=cfg.model_config().point_normals)
+    if cfg.mix_category is not None:
+        if not cfg.data_dir:
+            raise ConfigError("mix_category mixes procedural identities into real data: set data_dir too")
+        if not 0.0 < cfg.mix_share < 1.0:
+            raise ConfigError(f"mix_share must be in (0, 1); got {cfg.mix_share!r}")
     if cfg.data_dir:
         data, _ = load_mesh_category(cfg.data_dir, cfg.test_identities, cfg.frame_step, cfg.max_frames,
                                      spec=spec, test_clips=cfg.test_clips, seen_test=cfg.test_seen_clips,
                                      cache_dir=cfg.cache_dir, log=log)
+        if cfg.mix_category is not None:
+            mixed = load_procedural(cfg.mix_category, cfg.mix_identities, cfg.sequences_per_identity,
+                                    cfg.max_frames, spec=spec, cache_dir=cfg.cache_dir,
+                                    workers=cfg.data_workers, log=log)
+            data.mixed = len(mixed.splits["train"])
+            data.splits["train"] = data.splits["train"] + mixed.splits["train"]
+            log(f"[data] mixed in {data.mixed} {cfg.mix_category} training sequences "
+                f"({cfg.mix_share:.0%} of the pairs)")
         return data
     return load_procedural(cfg.category, cfg.n_identities, cfg.sequences_per_identity, cfg.max_frames,
                            spec=spec, cache_dir=cfg.cache_dir, workers=cfg.data_workers, log=log)
@@ -330,7 +349,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=pct_start,
                                                 anneal_strategy="linear")
     sampler = PairSampler(data.splits["train"], model_cfg.n_points, cfg.n_queries, seed=cfg.seed + 1000 * env.rank,
-                          stretch=cfg.stretch, turn=cfg.turn, turn_share=cfg.turn_share,
+                          mixed=data.mixed, mix_share=cfg.mix_share, stretch=cfg.stretch, turn=cfg.turn,
+                          turn_share=cfg.turn_share,
                           grid=(model_cfg.grid_res, model_cfg.half_extent))
     history: list[dict] = []
     step = 0
