@@ -33,9 +33,8 @@ from pathlib import Path
 import numpy as np
 
 KEYFRAMES = (1, 9, 17, 25)  # rest, then one edit per keyframe
-# --edits auto. The bundled `animals` model keeps generic edits: its blobs lie on the mid-plane, so
-# no blob sits on one leg (docs/experiments/2026-12-15-stag-legs.md); `--edits quadruped` for one whose do.
-AUTO_EDITS = {"characters": "humanoid", "quadruped": "quadruped"}
+# --edits auto: the edits each bundled model's blobs can make (the other models get generic ones).
+AUTO_EDITS = {"animals": "quadruped", "characters": "humanoid", "quadruped": "quadruped"}
 
 
 @dataclass

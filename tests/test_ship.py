@@ -135,6 +135,27 @@ def test_demo_makes_the_quadruped_edits_on_the_bundled_quadruped(tmp_path, capsy
     assert np.abs(raised - rest)[others].max() < 0.02
 
 
+def test_demo_makes_the_quadruped_edits_on_the_bundled_animals_stag(tmp_path, capsys):
+    """--edits auto picks the quadruped edits for the bundled animals model too: on its sample
+    (the Stag, held out of training) each edit finds blobs of its own, and raising the front leg
+    moves a leg, not the body."""
+    pytest.importorskip("bpy")
+    sys.path.insert(0, str(ROOT))
+    import trimesh
+
+    import demo
+
+    out = tmp_path / "demo"
+    assert demo.main(["--model", "animals", "--out", str(out), "--no-render"]) == 0
+    said = capsys.readouterr().out
+    assert all(edit in said for edit in ("left front leg raised 60°", "head turned 45°", "right hind leg swung back"))
+    rest, raised = (trimesh.load(out / "frames" / f"animals_{f:04d}.obj", process=False).vertices
+                    for f in demo.KEYFRAMES[:2])
+    moved = np.linalg.norm(raised - rest, axis=1) > 0.02 * np.ptp(rest, axis=0).max()
+    assert 0.01 < moved.mean() < 0.25, moved.mean()
+    assert rest[moved, 2].mean() < rest[:, 2].mean()  # below the body's middle: a leg
+
+
 def test_humanoid_edits_raise_the_arm_bend_the_knee_and_turn_the_head():
     import demo
 
