@@ -111,9 +111,9 @@ def test_demo_converts_to_an_armature_and_exports_it(shipped, tmp_path):
     assert (out / "toy_armature.glb").stat().st_size > 0
 
 
-def test_demo_makes_the_quadruped_edits_on_the_bundled_quadruped(tmp_path, capsys):
-    """--edits auto picks the quadruped edits for the bundled quadruped; each finds its blobs on
-    the bundled sample and moves the part it names (the left front foot forward and up)."""
+def quadruped_demo(model: str, tmp_path, capsys) -> tuple[np.ndarray, np.ndarray]:
+    """``demo.py --model <model>`` with --edits auto: the quadruped edits must all find their
+    blobs. Returns the re-posed mesh's vertices at rest and with the front leg raised."""
     pytest.importorskip("bpy")
     sys.path.insert(0, str(ROOT))
     import trimesh
@@ -121,11 +121,18 @@ def test_demo_makes_the_quadruped_edits_on_the_bundled_quadruped(tmp_path, capsy
     import demo
 
     out = tmp_path / "demo"
-    assert demo.main(["--model", "quadruped", "--out", str(out), "--no-render"]) == 0
+    assert demo.main(["--model", model, "--out", str(out), "--no-render"]) == 0
     said = capsys.readouterr().out
     assert all(edit in said for edit in ("left front leg raised 60°", "head turned 45°", "right hind leg swung back"))
-    rest, raised = (trimesh.load(out / "frames" / f"quadruped_{f:04d}.obj", process=False).vertices
+    rest, raised = (trimesh.load(out / "frames" / f"{model}_{f:04d}.obj", process=False).vertices
                     for f in demo.KEYFRAMES[:2])
+    return rest, raised
+
+
+def test_demo_makes_the_quadruped_edits_on_the_bundled_quadruped(tmp_path, capsys):
+    """--edits auto picks the quadruped edits for the bundled quadruped; each finds its blobs on
+    the bundled sample and moves the part it names (the left front foot forward and up)."""
+    rest, raised = quadruped_demo("quadruped", tmp_path, capsys)
     # The sample faces +X (its head's end), so its left is +Y: the lowest left front vertices.
     foot = (rest[:, 0] > 0.1) & (rest[:, 1] > 0.03) & (rest[:, 2] < 0.05)
     assert foot.sum() > 10
@@ -139,18 +146,7 @@ def test_demo_makes_the_quadruped_edits_on_the_bundled_animals_stag(tmp_path, ca
     """--edits auto picks the quadruped edits for the bundled animals model too: on its sample
     (the Stag, held out of training) each edit finds blobs of its own, and raising the front leg
     moves a leg, not the body."""
-    pytest.importorskip("bpy")
-    sys.path.insert(0, str(ROOT))
-    import trimesh
-
-    import demo
-
-    out = tmp_path / "demo"
-    assert demo.main(["--model", "animals", "--out", str(out), "--no-render"]) == 0
-    said = capsys.readouterr().out
-    assert all(edit in said for edit in ("left front leg raised 60°", "head turned 45°", "right hind leg swung back"))
-    rest, raised = (trimesh.load(out / "frames" / f"animals_{f:04d}.obj", process=False).vertices
-                    for f in demo.KEYFRAMES[:2])
+    rest, raised = quadruped_demo("animals", tmp_path, capsys)
     moved = np.linalg.norm(raised - rest, axis=1) > 0.02 * np.ptp(rest, axis=0).max()
     assert 0.01 < moved.mean() < 0.25, moved.mean()
     assert rest[moved, 2].mean() < rest[:, 2].mean()  # below the body's middle: a leg
