@@ -65,16 +65,20 @@ def _blob_motions(rest: Blobs, posed: Blobs) -> tuple[torch.Tensor, torch.Tensor
     return _blob_linear(rest, posed), rest.x, posed.x
 
 
+def _placements(points: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
+    """Where each blob's motion alone puts each point. Shapes: (B, V, 3), (B, K) -> (B, V, K, 3)"""
+    A, x0, x1 = _blob_motions(rest.to(points), posed.to(points))
+    offset = points[:, :, None, :] - x0[:, None]  # (B, V, K, 3)
+    return torch.einsum("bkij,bvkj->bvki", A, offset) + x1[:, None]
+
+
 def carry_points(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
     """Points moved by the blobs' motions from ``rest`` to ``posed``, blended by ``weights``;
     differentiable in both blob sets (the decoder's local path carries source points with it).
 
     Shapes: points (B, V, 3), weights (B, V, K), rest / posed (B, K) -> (B, V, 3)
     """
-    A, x0, x1 = _blob_motions(rest.to(points), posed.to(points))
-    offset = points[:, :, None, :] - x0[:, None]  # (B, V, K, 3)
-    moved = torch.einsum("bkij,bvkj->bvki", A, offset) + x1[:, None]  # (B, V, K, 3)
-    return (weights[..., None] * moved).sum(2)
+    return (weights[..., None] * _placements(points, rest, posed)).sum(2)
 
 
 def carry_normals(normals: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed: Blobs) -> torch.Tensor:
@@ -103,8 +107,7 @@ def blend_spread(points: torch.Tensor, weights: torch.Tensor, rest: Blobs, posed
 
     Shapes: points (V, 3), weights (V, K), rest / posed (1, K), blended (V, 3) -> (V,)
     """
-    A, x0, x1 = _blob_motions(rest.to(points), posed.to(points))
-    moved = torch.einsum("kij,vkj->vki", A[0], points[:, None] - x0[0]) + x1[0]  # (V, K, 3)
+    moved = _placements(points[None], rest, posed)[0]  # (V, K, 3)
     return (weights * ((moved - blended[:, None]) ** 2).sum(-1)).sum(-1).sqrt()
 
 
@@ -233,6 +236,7 @@ class SurfaceTracker:
         self.queried = None  # (S,) welded points the decoder is asked at; None: all
         if self.averaging is not None and W > max_queries:
             self.queried = torch.from_numpy(np.sort(np.random.default_rng(0).permutation(W)[:max_queries]))
+        self._sub = slice(None) if self.queried is None else self.queried  # indexes the queried points
 
     def _unweld(self, p: torch.Tensor) -> np.ndarray:
         """Welded points -> every vertex. Shapes: (W, 3) -> (V, 3) float64"""
@@ -316,8 +320,7 @@ class SurfaceTracker:
         returned as it is, and a decoder that is off by a little everywhere moves nothing.
         The correction is also faded out where the blobs moved a vertex by less than
         ``motion_scale`` (normalized units), so parts the pose leaves alone stay exact."""
-        sub = self.points if self.queried is None else self.points[self.queried]
-        self.rest_pull = self._pull(field, sub)  # (S, 3)
+        self.rest_pull = self._pull(field, self.points[self._sub])  # (S, 3)
 
     def __call__(self, posed: Blobs, field: Callable[[torch.Tensor], torch.Tensor] | None) -> np.ndarray:
         """The rest mesh in a pose: skinned, then (with a field) tracked onto its surface.
@@ -325,13 +328,13 @@ class SurfaceTracker:
         ``field`` maps normalized points (Q, 3) to occupancy logits (Q,), e.g. ``Rigger.field``.
         Shapes: -> (V, 3) float64, normalized space (every vertex, welded copies together).
         """
+        posed = posed.detach().to("cpu")
         p = self.skin(posed)
         if field is not None and self.iterations > 0:
-            start = p if self.queried is None else p[self.queried]
+            start, w = p[self._sub], self.weights[self._sub]  # (S, 3), (S, K)
             pull = self._pull(field, start)
             if self.rest_pull is not None:
-                w = self.weights if self.queried is None else self.weights[self.queried]
-                A = _blob_motions(self.rest, posed.detach().to("cpu"))[0][0]
+                A = _blob_motions(self.rest, posed)[0][0]
                 A_blend = torch.einsum("sk,kij->sij", w, A.to(w))  # (S, 3, 3)
                 pull = pull - torch.einsum("sij,sj->si", A_blend, self.rest_pull)
                 if self.rest_tolerance is not None:
@@ -341,10 +344,8 @@ class SurfaceTracker:
                     err = self.rest_pull.norm(dim=-1, keepdim=True)  # (S, 1)
                     pull = pull * (1.0 - err / self.rest_tolerance).clamp(min=0.0)
             if self.blend_tolerance is not None:
-                pts = self.points if self.queried is None else self.points[self.queried]
-                w = self.weights if self.queried is None else self.weights[self.queried]
-                pull = pull * (blend_spread(pts, w, self.rest, posed.detach().to("cpu"), start)
-                               / self.blend_tolerance).clamp(max=1.0)[:, None]
+                spread = blend_spread(self.points[self._sub], w, self.rest, posed, start)  # (S,)
+                pull = pull * (spread / self.blend_tolerance).clamp(max=1.0)[:, None]
             correction = torch.from_numpy(np.ascontiguousarray(self._spread(pull), np.float32))
             if self.rest_pull is not None and self.motion_scale:
                 # Only where the blobs moved the mesh: elsewhere the pose did not change the
