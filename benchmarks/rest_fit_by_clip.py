@@ -3,10 +3,11 @@
     python benchmarks/rest_fit_by_clip.py fish quadruped
 
 Per test clip of each bundled model (the split its card reports): the decoded rest pose's IoU
-against the source mesh's own inside/outside (``Rigger.rest_iou`` at ``rest_fit_points``, what
-Auto scores by), and, from the card, keep my mesh minus blob skinning (IoU, CD-L1) and the
-decoded re-pose minus skinning (IoU). It asks whether a clip's rest fit, known at inference,
-tells where the tracker's correction should be trusted less (issue 11).
+against the source mesh's own inside/outside (``Rigger.rest_iou`` at ``rest_fit_points``, the
+rest-reconstruction factor of Auto's score, ``canor_blender.models.rank_models``), and, from the
+card, keep my mesh minus blob skinning (IoU, CD-L1) and the decoded re-pose minus skinning (IoU).
+It asks whether a clip's rest fit, known at inference, tells where the tracker's correction
+should be trusted less (issue 11).
 """
 
 from __future__ import annotations
