@@ -7,7 +7,7 @@ import trimesh
 
 from canor_core import Blobs, Rigger
 from canor_core.deform import blob_skinning
-from training.evaluate import evaluate, markdown_table, procedural_test_sequences
+from training.evaluate import evaluate, evaluate_sequence, markdown_table, procedural_test_sequences
 
 
 def blobs(x, r=None):
@@ -45,6 +45,20 @@ def test_evaluation_protocol_runs_and_reports_every_method(model):
     assert table.count("\n") == 4 and "**mean**" in table and "keep my mesh IoU" in table
     assert 0 <= row["keep_my_mesh"]["folds"] < 0.01 and result["mean"]["keep_my_mesh"]["folds"] >= 0
     json.dumps(result)
+
+
+def test_a_bake_that_moves_nothing_scores_exactly_what_blob_skinning_scores(model):
+    # The two deformations share the source's faces: scored on one draw of surface samples, their
+    # difference is what the bake moved, not sampling noise (which alone put 1e-5 of CD-L1
+    # between identical meshes and counted the bake "worse than skinning" on such clips).
+    seq = procedural_test_sequences("laptop", 5, sequences_per_identity=1, max_frames=3, mesh_res=64)[0]
+    methods = ("blob_skinning", "keep_my_mesh")
+    skin_only = evaluate_sequence(Rigger(model), seq, 2, 32, methods=methods, tracker_options={"iterations": 0})
+    for key in ("iou", "cd_l1", "cd_l2"):  # equal up to float32 round trips through object space
+        assert np.isclose(skin_only["keep_my_mesh"][key], skin_only["blob_skinning"][key], rtol=1e-5, atol=0), key
+    tracked = evaluate_sequence(Rigger(model), seq, 2, 32, methods=methods)
+    assert tracked["blob_skinning"] == skin_only["blob_skinning"]
+    assert tracked["keep_my_mesh"]["cd_l1"] != skin_only["keep_my_mesh"]["cd_l1"]  # the tracker moved it
 
 
 def test_skin_parts_name_the_dominant_bone_of_the_nearest_weighted_vertex():

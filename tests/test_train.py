@@ -62,6 +62,23 @@ def test_resume_refuses_a_different_run(tmp_path, cache):
         train(small(tmp_path, cache, steps=20), log=lambda *a: None)
 
 
+def test_a_finished_checkpoint_alone_is_returned_untrained_and_anything_else_is_kept(tmp_path, cache):
+    # A bundled model put back into its run folder (no optimizer state) to measure its card again.
+    done = train(small(tmp_path / "a", cache), log=lambda *a: None)
+    alone = tmp_path / "b" / "run"
+    alone.mkdir(parents=True)
+    weights = (tmp_path / "a" / "run" / "checkpoint.safetensors").read_bytes()
+    (alone / "checkpoint.safetensors").write_bytes(weights)
+    lines = []
+    again = train(small(tmp_path / "b", cache, cache_dir=str(tmp_path / "no-cache")), log=lines.append)
+    assert again["weights_sha256"] == done["weights_sha256"] and again["step"] == 12
+    assert again["history"] == done["history"] and "nothing to train" in lines[-1]
+    assert not (tmp_path / "no-cache").exists()  # its data was never loaded
+    with pytest.raises(ValueError, match="not overwritten"):  # another run's checkpoint in its place
+        train(small(tmp_path / "b", cache, steps=20), log=lambda *a: None)
+    assert (alone / "checkpoint.safetensors").read_bytes() == weights
+
+
 def test_two_process_gloo_run_keeps_weights_identical(tmp_path, cache):
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",

@@ -222,14 +222,18 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
             per_method["source_unchanged"].append(_scores(src_inside, src_surface, true_inside, true_surface))
         skinned = trimesh.Trimesh(blob_skinning(rest_verts, rig.blobs, rigger.posed_blobs(rig, pose).to("cpu")),
                                   source.mesh.faces, process=False)
+        # The bake is scored on the draw of surface samples skinning is scored on (one seed: the same
+        # faces and barycentric points of one mesh), so a bake that moved nothing scores what skinning
+        # does, and the two columns differ by what the bake moved, not by two draws' sampling noise.
+        bake_seed = seed + 4
         if "blob_skinning" in methods:
-            skinned_surface = surface_samples(skinned, CHAMFER_POINTS, seed + 4)
+            skinned_surface = surface_samples(skinned, CHAMFER_POINTS, bake_seed)
             per_method["blob_skinning"].append(_scores(winding_inside(skinned, probe), skinned_surface, true_inside,
                                                        true_surface))
         if "keep_my_mesh" in methods:
             kept = trimesh.Trimesh(norm.to_normalized(track(pose)), source.mesh.faces, process=False)
             per_method["keep_my_mesh"].append(_scores(winding_inside(kept, probe),
-                                                      surface_samples(kept, CHAMFER_POINTS, seed + 5),
+                                                      surface_samples(kept, CHAMFER_POINTS, bake_seed),
                                                       true_inside, true_surface)
                                               | {"folds": _fold_fraction(kept, skinned)})
     keys = {m: (rows[0] if rows else dict.fromkeys(METRICS)) for m, rows in per_method.items()}

@@ -332,6 +332,20 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         raise ConfigError("lambda_turn needs turned pairs: set turn (degrees) above 0")
     torch.manual_seed(cfg.seed)
 
+    if ckpt_path.exists() and not state_path.exists():
+        # A checkpoint alone (e.g. a bundled model put back into its run's folder to measure its
+        # card again): a finished run of this config is returned as it is, without its data;
+        # anything else in its place is never overwritten.
+        saved, meta = load_checkpoint(ckpt_path)
+        if (meta.get("step") == cfg.steps == meta.get("train_config", {}).get("steps")
+                and saved.cfg == model_cfg):
+            env.close()
+            say(f"[train] {ckpt_path} is a finished run of this config ({cfg.steps} steps); nothing to train")
+            return {"step": cfg.steps, "checkpoint": str(ckpt_path), "history": meta.get("history", []),
+                    "weights_sha256": weights_digest(saved), "step_losses": []}
+        raise ConfigError(f"{ckpt_path} holds a checkpoint without its training state "
+                          f"({state_path.name}) that is not a finished run of this config; "
+                          "use a new out_dir (it is not overwritten)")
     resuming = ckpt_path.exists() and state_path.exists()
     parent = warm_start_record(cfg.init_from, model_cfg) if cfg.init_from and not resuming else None
     parent_weights = parent.pop("state_dict") if parent else None
