@@ -344,8 +344,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             return {"step": cfg.steps, "checkpoint": str(ckpt_path), "history": meta.get("history", []),
                     "weights_sha256": weights_digest(saved), "step_losses": []}
         raise ConfigError(f"{ckpt_path} holds a checkpoint without its training state "
-                          f"({state_path.name}) that is not a finished run of this config; "
-                          "use a new out_dir (it is not overwritten)")
+                          f"({state_path.name}) that is not a finished run of this config; it is not "
+                          f"overwritten: use a new out_dir (init_from={ckpt_path} starts from its weights)")
     resuming = ckpt_path.exists() and state_path.exists()
     parent = warm_start_record(cfg.init_from, model_cfg) if cfg.init_from and not resuming else None
     parent_weights = parent.pop("state_dict") if parent else None
