@@ -317,6 +317,12 @@ def turn_term(model: CanorModel, turned: Blobs, batch: dict[str, torch.Tensor], 
     return turn_consistency_loss(turned[chosen], teacher, turn, centre, model.cfg.init_radius)
 
 
+def _same_run(saved: CanorModel, meta: dict, cfg: TrainConfig, model_cfg: CanorConfig) -> bool:
+    """Whether a checkpoint (its model and metadata) is of the run ``cfg`` describes: the same
+    number of steps (the schedule) and model config."""
+    return meta.get("train_config", {}).get("steps") == cfg.steps and saved.cfg == model_cfg
+
+
 def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[str, Any]:
     """Run (or resume) training; returns a summary. ``stop_after`` ends the process early
     after that many steps, as an interruption would (for tests of resuming)."""
@@ -337,8 +343,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         # card again): a finished run of this config is returned as it is, without its data;
         # anything else in its place is never overwritten.
         saved, meta = load_checkpoint(ckpt_path)
-        if (meta.get("step") == cfg.steps == meta.get("train_config", {}).get("steps")
-                and saved.cfg == model_cfg):
+        if meta.get("step") == cfg.steps and _same_run(saved, meta, cfg, model_cfg):
             env.close()
             say(f"[train] {ckpt_path} is a finished run of this config ({cfg.steps} steps); nothing to train")
             return {"step": cfg.steps, "checkpoint": str(ckpt_path), "history": meta.get("history", []),
@@ -371,7 +376,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     if resuming:
         saved, meta = load_checkpoint(ckpt_path, env.device)
         parent = meta.get("init_from")  # the warm start it made, even if that file is gone since
-        if meta.get("train_config", {}).get("steps") != cfg.steps or saved.cfg != model_cfg:
+        if not _same_run(saved, meta, cfg, model_cfg):
             raise ConfigError(f"{out} holds a run with another config; use a new out_dir to start afresh")
         model.load_state_dict(saved.state_dict())
         extra = load_train_state(state_path, opt)
