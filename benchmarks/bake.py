@@ -6,7 +6,9 @@
 Rigs the analytic toy quadruped meshed to about 10k vertices, keyframes one blob, and
 bakes the same frames three ways through the add-on's API: blob skinning only (no decoder,
 the baseline), keep-my-mesh (skinning + surface tracking, PC2) and neural remesh
-(marching cubes at --resolution, Alembic). Then, as the reference for real-time playback, the
+(marching cubes at --resolution, Alembic), the last two as the add-on runs them (the field of
+``TRACK_DRAWS`` and ``FIELD_DRAWS`` of the rig's draws) and again with the two swapped. Then, as
+the reference for real-time playback, the
 rig converted into a Blender armature (``canor_blender.skeleton``) plays the same frames through
 Blender's own Armature modifier (depsgraph evaluation of the deformed mesh per frame; the
 conversion itself is not timed). Compare the ratios within one run.
@@ -98,8 +100,15 @@ def main(argv=None) -> int:
             yield f
 
     rows = [("blob skinning only (baseline)", per_frame(skinning))]
-    rows.append(("keep my mesh (tracked, PC2)", per_frame(bake("KEEP"))))
-    rows.append((f"neural remesh {args.resolution}³ (Alembic)", per_frame(bake("REMESH"))))
+    rows.append((f"keep my mesh (tracked, PC2), field of {rigger.track_draws} draw(s)", per_frame(bake("KEEP"))))
+    rows.append((f"neural remesh {args.resolution}³ (Alembic), field of {rigger.field_draws} draw(s)",
+                 per_frame(bake("REMESH"))))
+    # The same bakes with the other one's draws: what averaging costs (the paper's field is one draw's)
+    saved = rigger.track_draws, rigger.field_draws
+    rigger.track_draws, rigger.field_draws = saved[1], saved[0]
+    rows.append((f"keep my mesh, field of {rigger.track_draws} draw(s)", per_frame(bake("KEEP"))))
+    rows.append((f"neural remesh {args.resolution}³, field of {rigger.field_draws} draw(s)", per_frame(bake("REMESH"))))
+    rigger.track_draws, rigger.field_draws = saved
     from canor_blender import skeleton
 
     skeleton.convert_to_armature(scene, root, 1, args.frames, n_poses=8, n_held_out=2, progress=lambda _: None)

@@ -6,9 +6,10 @@ Per test clip (the split the model's card reports, frame 0 the source, ``--max-t
 later frames the targets, the card's number by default), every variant re-poses the source
 mesh with the same rig and the same poses, scored by ``training.evaluate.evaluate_sequence``
 against the target and compared with blob skinning. A variant is ``name:key=value,...`` of ``SurfaceTracker``
-options (``name:`` alone is the add-on's default). Prints, per variant, the mean IoU and
-CD-L1 and the clips on which it is worse than skinning (IoU lower or CD-L1 higher); with
-``--json`` the per-clip rows as well. This measures accuracy, so timings are not reported.
+options (``name:`` alone is the add-on's default; ``draws=N``: the tracked field of the rig's first N
+draws, ``Rigger.tracker``). Prints, per variant, the mean IoU and CD-L1 and the clips on which
+it is worse than skinning (IoU lower or CD-L1 higher); with ``--json`` the per-clip rows as well.
+This measures accuracy, so timings are not reported.
 """
 
 from __future__ import annotations

@@ -21,6 +21,12 @@ DELAY = 0.15  # seconds of quiet before a decode starts
 _state = {"due": None, "root": None, "job": None, "message": None}
 
 
+# The preview decodes the field of the rig's first draw only: the bake and the neural remesh
+# average FIELD_DRAWS draws (canor_core.inference), which costs as many decodes; a preview is a
+# guide to the pose at a low resolution, and one decode keeps it interactive.
+PREVIEW_DRAWS = 1
+
+
 def _preview_object(root: bpy.types.Object) -> bpy.types.Object:
     obj = next((c for c in root.children if c.canor.role == "PREVIEW"), None)
     if obj is None:
@@ -41,7 +47,7 @@ def _show(root: bpy.types.Object, vertices: np.ndarray, faces: np.ndarray) -> No
 def update(scene: bpy.types.Scene, root: bpy.types.Object) -> bpy.types.Object:
     """Decode the rig's current pose at the preview resolution, now. -> the preview object"""
     rigger, rig = api.load_rig(root)
-    mesh = rigger.repose(rig, api.read_pose(root), resolution=scene.canor.preview_resolution)
+    mesh = rigger.repose(rig, api.read_pose(root), resolution=scene.canor.preview_resolution, draws=PREVIEW_DRAWS)
     _show(root, np.asarray(mesh.vertices), np.asarray(mesh.faces))
     return _preview_object(root)
 
@@ -90,7 +96,7 @@ def _tick() -> float | None:
 
     def work():
         try:
-            mesh = rigger.repose(rig, pose, resolution=res)
+            mesh = rigger.repose(rig, pose, resolution=res, draws=PREVIEW_DRAWS)
         except CanorError as exc:  # shown on the main thread; the preview keeps its last mesh
             job["error"] = str(exc)
             return

@@ -53,9 +53,18 @@ SUPPORT, SUPPORT_KERNEL, SUPPORT_SLOPE = 0.1, 0.1, 400.0
 # A rig's blobs, and a pose read from a shape, are the mean (``Blobs.mean``) of the blobs encoded
 # from this many independent draws of the model's surface samples (seeds seed, seed + 1, ...):
 # one draw's blobs carry its sampling noise into every pose, which blurs both the decoded mesh and
-# blob skinning (docs/experiments/2026-12-14-blob-draws.md). The decoder reads the first draw's
-# samples and features, the density it was trained on.
+# blob skinning (docs/experiments/2026-12-14-blob-draws.md).
 BLOB_DRAWS = 4
+# The decoded field (a deviation at inference, like the draws above) is the mean occupancy
+# probability of the decoder read with the point features of each of the rig's first FIELD_DRAWS
+# draws (each at the density it was trained on, with the same posed blobs): what one draw's
+# sampling noise puts into the surface (fragments, a dented part) the others do not, so it drops
+# out (docs/experiments/2026-12-17-field-draws.md). 1: the first draw's field, the paper's.
+FIELD_DRAWS = 4
+# Keep my mesh (``Rigger.tracker``) reads the field of the first TRACK_DRAWS draws: tracking asks
+# the field at every frame, so each draw costs the bake a decode and its Newton steps (4 draws:
+# 3.8 x the time of one a frame), for 0.0003 (quadruped) to 0.0007 (animals) IoU.
+TRACK_DRAWS = 1
 # With a reach (normalized units), a pose read from a shape (``Rigger.pose_of``) turns each blob
 # by the rotation that carries the centres around it (a Gaussian of that reach) onto where they
 # were read (``deform.centre_turns``), not by the network's rotation head: on a body lying on its
@@ -170,7 +179,11 @@ class Rig:
     normalization: Normalization
     model_id: str  # fingerprint of the checkpoint that encoded it
     seed: int = 0
+    # The samples of the rig's other draws (seeds seed + 1, ...), each like ``points``: the
+    # decoded field averages over them (``FIELD_DRAWS``). Empty: a rig of one draw.
+    draw_points: tuple[np.ndarray, ...] = ()
     _features: torch.Tensor | None = field(default=None, repr=False, compare=False)
+    _draw_features: list | None = field(default=None, repr=False, compare=False)
 
     @property
     def n_blobs(self) -> int:
@@ -194,7 +207,8 @@ class Rig:
         return {"format_version": RIG_FORMAT_VERSION, "model_id": self.model_id, "seed": self.seed,
                 "normalization": {"center": list(self.normalization.center),
                                   "extent": self.normalization.extent},
-                "blobs": self.blobs.to_dict(), "points": self.points.tolist()}
+                "blobs": self.blobs.to_dict(), "points": self.points.tolist()} | (
+                {"draw_points": [p.tolist() for p in self.draw_points]} if self.draw_points else {})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Rig:
@@ -203,17 +217,29 @@ class Rig:
                 raise InputError(f"rig format {data['format_version']} is newer than this canor_core")
             norm = Normalization(tuple(float(c) for c in data["normalization"]["center"]),
                                  float(data["normalization"]["extent"]))
-            try:
-                raw = np.asarray(data["points"], dtype=np.float64)
-            except (TypeError, ValueError):
-                raise InputError("rig points is not a numeric array") from None
-            if raw.ndim != 2 or raw.shape[1] not in (3, 6):  # xyz, or xyz and unit normal
-                raise InputError(f"rig points has shape {raw.shape}, expected (N, 3) or (N, 6)")
-            points = _finite_array(raw, "rig points", (-1, raw.shape[1])).astype(np.float32)
+            points = _rig_points(data["points"], "rig points")
+            more = data.get("draw_points", [])
+            if not isinstance(more, list):
+                raise InputError("rig draw_points is not a list of point arrays")
+            draws = tuple(_rig_points(p, f"rig draw_points[{i}]", points.shape) for i, p in enumerate(more))
             return cls(Blobs.from_dict(data["blobs"]), points, norm, str(data["model_id"]),
-                       int(data.get("seed", 0)))
+                       int(data.get("seed", 0)), draws)
         except (KeyError, TypeError) as exc:
             raise InputError(f"rig data is incomplete or malformed ({exc!r})") from None
+
+
+def _rig_points(values: Any, what: str, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """A rig's stored surface samples, checked (``shape``: the first draw's, which the others
+    must match). Shapes: -> (N, 3) or (N, 6) float32"""
+    try:
+        raw = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} is not a numeric array") from None
+    if raw.ndim != 2 or raw.shape[1] not in (3, 6):  # xyz, or xyz and unit normal
+        raise InputError(f"{what} has shape {raw.shape}, expected (N, 3) or (N, 6)")
+    if shape is not None and raw.shape != shape:
+        raise InputError(f"{what} has shape {raw.shape}, the rig's points {shape}")
+    return _finite_array(raw, what, (-1, raw.shape[1])).astype(np.float32)
 
 
 def _finite_array(values: Any, what: str, shape: tuple[int, int]) -> np.ndarray:
@@ -375,20 +401,24 @@ class Rigger:
 
     def __init__(self, model: CanorModel, metadata: dict | None = None, model_id: str = "unsaved",
                  device: str | torch.device = "cpu", support: float | None = SUPPORT, draws: int = BLOB_DRAWS,
-                 turns: float | None = CENTRE_TURNS):
+                 turns: float | None = CENTRE_TURNS, field_draws: int = FIELD_DRAWS):
         """``support`` (normalized units): the decoded occupancy is faded out farther than
         this from the source surface carried to the pose by the blobs, outside the posed blobs
         (see ``SUPPORT``); None: the decoder's field as it is. ``draws``: how many draws of
         surface samples a rig's blobs and a read pose average (see ``BLOB_DRAWS``; 1: one draw,
         the paper's inference). ``turns``: a read pose's rotations from the motion of the centres
-        within about this reach of each blob (see ``CENTRE_TURNS``); None: the network's."""
+        within about this reach of each blob (see ``CENTRE_TURNS``); None: the network's.
+        ``field_draws``: how many of a rig's draws the decoded field averages (see
+        ``FIELD_DRAWS``; at most ``draws`` are made, and a rig of fewer gives what it has)."""
         if support is not None and not support > 0:
             raise ValueError(f"support must be positive or None (the decoder alone); got {support!r}")
-        if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
-            raise ValueError(f"draws must be a positive integer; got {draws!r}")
+        for name, value in (("draws", draws), ("field_draws", field_draws)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer; got {value!r}")
         if turns is not None and (isinstance(turns, bool) or not isinstance(turns, (int, float)) or not turns > 0):
             raise ValueError(f"turns must be a positive reach (normalized units) or None; got {turns!r}")
-        self.draws, self.turns = draws, turns
+        self.draws, self.turns, self.field_draws = draws, turns, field_draws
+        self.track_draws = TRACK_DRAWS  # the draws keep my mesh tracks (``tracker``)
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.metadata = metadata or {}
@@ -398,14 +428,16 @@ class Rigger:
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str | torch.device = "cpu",
-             support: float | None = SUPPORT, draws: int = BLOB_DRAWS, turns: float | None = CENTRE_TURNS) -> Rigger:
+             support: float | None = SUPPORT, draws: int = BLOB_DRAWS, turns: float | None = CENTRE_TURNS,
+             field_draws: int = FIELD_DRAWS) -> Rigger:
         """Load a bundled model by name (``bundled_models()``) or a checkpoint file (CPU by
         default; 'cuda' or 'mps' when asked)."""
         path = resolve_model(path)
         device = resolve_device(device)
         model, metadata = load_checkpoint(path, device)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        return cls(model, metadata, model_id=digest, device=device, support=support, draws=draws, turns=turns)
+        return cls(model, metadata, model_id=digest, device=device, support=support, draws=draws, turns=turns,
+                   field_draws=field_draws)
 
     @torch.no_grad()
     def rig(self, shape: ShapeInput, seed: int = 0) -> Rig:
@@ -413,8 +445,9 @@ class Rigger:
         samples = self._samples(shape, seed)  # validates the input
         norm = Normalization.of_points(np.asarray(_as_vertices_faces(shape)[0], np.float64))
         blobs, points, features = self._encode(shape, norm, seed, samples)
-        rig = Rig(blobs.detach().to("cpu"), points, norm, self.model_id, seed)
-        rig._features = features
+        kept = min(self.draws, self.field_draws)  # the draws the field reads are stored
+        rig = Rig(blobs.detach().to("cpu"), points[0], norm, self.model_id, seed, tuple(points[1:kept]))
+        rig._features, rig._draw_features = features[0], features[1:kept]
         return rig
 
     @torch.no_grad()
@@ -431,15 +464,15 @@ class Rigger:
         return Pose(rig.normalization.to_object(b["x"][0]), rotation)
 
     def _encode(self, shape: ShapeInput, norm: Normalization, seed: int,
-                first: np.ndarray | None = None) -> tuple[Blobs, np.ndarray, torch.Tensor]:
+                first: np.ndarray | None = None) -> tuple[Blobs, list[np.ndarray], list[torch.Tensor]]:
         """The mean blobs of ``draws`` draws of surface samples (seeds seed, seed + 1, ...; ``first``:
-        the first draw's, if sampled already), with the first draw's normalized samples and
-        point features. Shapes: -> Blobs (1, K), (n_points, P), (1, n_points, C)"""
+        the first draw's, if sampled already), with each draw's normalized samples and point
+        features. Shapes: -> Blobs (1, K), draws x (n_points, P), draws x (1, n_points, C)"""
         draws = [first if i == 0 and first is not None else self._samples(shape, seed + i)
                  for i in range(self.draws)]
         points = [norm.samples_to_normalized(samples).astype(np.float32) for samples in draws]
         encoded = [self.model.encode(torch.from_numpy(p)[None].to(self.device)) for p in points]
-        return Blobs.mean([e["blobs"] for e in encoded]), points[0], encoded[0]["features"]
+        return Blobs.mean([e["blobs"] for e in encoded]), points, [e["features"] for e in encoded]
 
     def _samples(self, shape: ShapeInput, seed: int) -> np.ndarray:
         """The surface samples the model reads, object space. Shapes: -> (n_points, P)"""
@@ -458,10 +491,24 @@ class Rigger:
     def features(self, rig: Rig) -> torch.Tensor:
         """The rig's point features F (cached; recomputed from its points after a reload)."""
         if rig._features is None or rig._features.device != self.device:
-            with torch.no_grad():
-                points = torch.from_numpy(np.ascontiguousarray(rig.points, np.float32))[None].to(self.device)
-                rig._features = self.model.encode(points)["features"]
+            rig._features = self._point_features(rig.points)
         return rig._features
+
+    def _field_draws(self, rig: Rig, draws: int | None = None) -> list[tuple[np.ndarray, torch.Tensor]]:
+        """The samples and point features of each draw the field reads (``draws``, default
+        ``field_draws``; features cached)."""
+        if draws is not None and (isinstance(draws, bool) or not isinstance(draws, int) or draws < 1):
+            raise ValueError(f"field draws must be a positive integer; got {draws!r}")
+        more = rig.draw_points[:(draws or self.field_draws) - 1]
+        cached = rig._draw_features or []
+        if len(cached) < len(more) or any(f.device != self.device for f in cached[:len(more)]):
+            rig._draw_features = cached = [self._point_features(p) for p in more]
+        return [(rig.points, self.features(rig)), *zip(more, cached[:len(more)], strict=True)]
+
+    @torch.no_grad()
+    def _point_features(self, points: np.ndarray) -> torch.Tensor:
+        samples = torch.from_numpy(np.ascontiguousarray(points, np.float32))[None].to(self.device)
+        return self.model.encode(samples)["features"]
 
     def posed_blobs(self, rig: Rig, pose: Pose | None = None) -> Blobs:
         """The rig's identity with a pose (object space) applied; the rest pose when None."""
@@ -480,10 +527,16 @@ class Rigger:
             scale = scale.log().mean(-1, keepdim=True).exp()  # geometric mean, (1, K, 1)
         return Blobs(x=x, r=r, s=blobs.s * scale, o=blobs.o, f=blobs.f)
 
-    def _decode(self, rig: Rig, posed: Blobs) -> dict:
-        points = torch.from_numpy(np.ascontiguousarray(rig.points, np.float32))[None].to(self.device)
+    def _decode(self, rig: Rig, posed: Blobs, draws: int | None = None) -> dict:
+        """The decoded pose: of one draw, or ``{"draws": [...]}``, one decoded pose per draw."""
+        draws = [self._decode_draw(rig, posed, points, features)
+                 for points, features in self._field_draws(rig, draws)]
+        return draws[0] if len(draws) == 1 else {"draws": draws}
+
+    def _decode_draw(self, rig: Rig, posed: Blobs, samples: np.ndarray, features: torch.Tensor) -> dict:
+        points = torch.from_numpy(np.ascontiguousarray(samples, np.float32))[None].to(self.device)
         rest = rig.blobs.to(self.device)
-        decoded = self.model.decode(posed, self.features(rig), source=(points, rest))
+        decoded = self.model.decode(posed, features, source=(points, rest))
         if self.support is not None:
             local = decoded.get("local")
             if local is not None:  # the local path carried them already
@@ -495,16 +548,18 @@ class Rigger:
         return decoded
 
     @torch.no_grad()
-    def decode(self, rig: Rig, pose: Pose | None = None) -> dict:
+    def decode(self, rig: Rig, pose: Pose | None = None, draws: int | None = None) -> dict:
         """The decoded pose (grid tokens, the carried source points of a model with a local
         path, and those that bound the field's support); reuse it for many occupancy queries
-        (``occupancy``, ``field``).
+        (``occupancy``, ``field``). ``draws``: how many of the rig's draws the field averages
+        (default ``field_draws``; fewer is faster, e.g. for a live preview); with more than one,
+        ``{"draws": [...]}`` holds one such dict per draw.
 
         Shapes: -> {"tokens": (1, G, C), "local": None or ((1, N, P), (1, N, C)),
                     "support": ((N, 3), posed blobs) when ``support`` is set, ...}
         """
         self._check_rig(rig)
-        return self._decode(rig, self.posed_blobs(rig, pose))
+        return self._decode(rig, self.posed_blobs(rig, pose), draws)
 
     def rest_iou(self, rig: Rig, points: np.ndarray, inside: np.ndarray) -> float:
         """How well the decoder reproduces the rigged shape in its own pose: IoU of the decoded
@@ -541,22 +596,27 @@ class Rigger:
 
     @torch.no_grad()
     def repose(self, rig: Rig, pose: Pose | None = None, resolution: int = 128,
-               method: str = "coarse_to_fine", bound: float | None = None) -> trimesh.Trimesh:
+               method: str = "coarse_to_fine", bound: float | None = None, draws: int | None = None) -> trimesh.Trimesh:
         """The rig's shape in a new pose, as a marching-cubes mesh in object space.
 
         ``bound`` (normalized units, default the decoder's half-extent) is the half-side of
         the meshed cube. An empty mesh means the decoder saw no surface in that pose.
+        ``draws``: as for ``decode``.
         """
-        mesh, _ = extract_mesh(self.field(self.decode(rig, pose)), resolution, bound or self.cfg.half_extent, method)
+        mesh, _ = extract_mesh(self.field(self.decode(rig, pose, draws)), resolution, bound or self.cfg.half_extent,
+                               method)
         mesh.vertices = rig.normalization.to_object(mesh.vertices)
         return mesh
 
     def tracker(self, rig: Rig, vertices: np.ndarray, faces: np.ndarray | None = None,
-                relative_to_rest: bool = True, **options: Any) -> Callable[[Pose | None], np.ndarray]:
+                relative_to_rest: bool = True, draws: int | None = None,
+                **options: Any) -> Callable[[Pose | None], np.ndarray]:
         """A function re-posing one object-space mesh (the user's own vertices) per pose:
         blob skinning, then tracking onto the decoded surface (``canor_core.deform``).
         ``relative_to_rest``: track only the change of the decoded surface from the rest pose
         (the rest pose gives the mesh back unchanged; see ``SurfaceTracker.set_rest_field``).
+        ``draws``: how many of the rig's draws the tracked field averages (default ``track_draws``,
+        ``TRACK_DRAWS``).
         ``options`` go to ``SurfaceTracker`` (``iterations=0`` for skinning only).
 
         Shapes: vertices (V, 3), faces (F, 3); the function maps a pose to (V, 3).
@@ -570,8 +630,11 @@ class Rigger:
         norm = rig.normalization
         track = SurfaceTracker(norm.to_normalized(verts), faces, rig.blobs, c=self.cfg.kernel_c, **options)
 
+        draws = self.track_draws if draws is None else draws
+        self._field_draws(rig, draws)  # checks draws
+
         def decoded(posed: Blobs):
-            return self.field(self._decode(rig, posed))
+            return self.field(self._decode(rig, posed, draws))
 
         if track.iterations and relative_to_rest:
             with torch.no_grad():
@@ -588,7 +651,17 @@ class Rigger:
         return repose_vertices
 
     def field(self, decoded: dict):
-        """Occupancy logits of a decoded pose (``decode``) as a function of normalized points (Q, 3)."""
+        """Occupancy logits of a decoded pose (``decode``) as a function of normalized points (Q, 3):
+        with several draws, the logit of their mean probability."""
+        if "draws" in decoded:
+            fields = [self.field(d) for d in decoded["draws"]]
+
+            def mean_logits(points: torch.Tensor) -> torch.Tensor:
+                each = torch.stack([f(points) for f in fields])  # (D, Q)
+                # logit(mean sigmoid(l)) = log mean sigmoid(l) - log mean sigmoid(-l), stable
+                return (torch.nn.functional.logsigmoid(each).logsumexp(0)
+                        - torch.nn.functional.logsigmoid(-each).logsumexp(0))
+            return mean_logits
         tokens, local, support = decoded["tokens"], decoded.get("local"), decoded.get("support")
 
         def logits(points: torch.Tensor) -> torch.Tensor:
@@ -614,6 +687,6 @@ class Rigger:
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu", support: float | None = SUPPORT,
-         draws: int = BLOB_DRAWS, turns: float | None = CENTRE_TURNS) -> Rigger:
+         draws: int = BLOB_DRAWS, turns: float | None = CENTRE_TURNS, field_draws: int = FIELD_DRAWS) -> Rigger:
     """Load a bundled model by name, or a checkpoint file, into a ``Rigger`` (see ``Rigger.load``)."""
-    return Rigger.load(path, device, support=support, draws=draws, turns=turns)
+    return Rigger.load(path, device, support=support, draws=draws, turns=turns, field_draws=field_draws)

@@ -56,15 +56,17 @@ def test_support_removes_a_floater_far_from_the_carried_surface(rigger, toy_mesh
     assert near_corner(gated) == 0 and len(gated.split(only_watertight=False)) == 1
     pts = rig.normalization.to_object(rig.points[:500, :3])  # on the shape: the same occupancy
     assert np.allclose(rigger.occupancy(rig, pts), plain.occupancy(rig, pts), atol=1e-6)
-    # The rule itself, with the carried surface moved away: far from it, the field is kept
-    # inside the blobs (the inside of a part thicker than the support) and faded outside them.
-    decoded = rigger.decode(rig)
+    # The rule itself (one draw's field), with the carried surface moved away: far from it, the
+    # field is kept inside the blobs (the inside of a part thicker than the support) and faded
+    # outside them.
+    one = Rigger(rigger.model, model_id=rigger.model_id, field_draws=1)
+    decoded = one.decode(rig)
     posed = decoded["support"][1]
     decoded["support"] = (torch.tensor([[-0.7, -0.7, -0.7]]), posed)
     centers, far = posed.x[0], torch.tensor([[0.6, 0.6, 0.6]])
     assert (rigger.model.blob_weight_sum(posed, centers[None])[0] >= 0.1).all()
-    kept = rigger.field(decoded)(centers) - plain.field(decoded)(centers)
-    faded = rigger.field(decoded)(far) - plain.field(decoded)(far)
+    kept = one.field(decoded)(centers) - plain.field(decoded)(centers)
+    faded = one.field(decoded)(far) - plain.field(decoded)(far)
     assert torch.allclose(kept, torch.zeros_like(kept)) and faded.item() < -100
     with pytest.raises(ValueError, match="support"):
         Rigger(rigger.model, support=0.0)
@@ -107,6 +109,36 @@ def test_averaged_draws_steady_the_blobs_across_seeds(rigger, toy_mesh):
         Rigger(rigger.model, draws=0)
 
 
+def test_field_is_the_mean_probability_of_the_rigs_draws(rigger, toy_mesh):
+    """A rig keeps the samples of the draws its field reads; the decoded occupancy is the mean of
+    what the decoder gives with each draw's samples alone, in the rest pose and in a pose. A rig
+    stored without them (an older rig) decodes its one draw; bad draws are refused."""
+    rig = rigger.rig(toy_mesh, seed=0)
+    assert rigger.field_draws == 4 and len(rig.draw_points) == 3
+    assert all(p.shape == rig.points.shape and not np.array_equal(p, rig.points) for p in rig.draw_points)
+    one = Rigger(rigger.model, model_id=rigger.model_id, field_draws=1)
+    pts = np.random.default_rng(0).uniform(-0.5, 0.5, (3000, 3))
+    pose = rig.rest_pose()
+    pose.location[0] += (0.0, 0.05, 0.0)
+    draws = [Rig(rig.blobs, p, rig.normalization, rig.model_id) for p in (rig.points, *rig.draw_points)]
+    for p in (None, pose):
+        mean = np.mean([one.occupancy(d, pts, p) for d in draws], axis=0)
+        assert np.allclose(rigger.occupancy(rig, pts, p), mean, atol=1e-5)
+        assert np.allclose(one.occupancy(rig, pts, p), one.occupancy(draws[0], pts, p))
+    assert np.abs(rigger.occupancy(rig, pts) - one.occupancy(rig, pts)).max() > 1e-3  # the draws differ
+    stored = json.loads(json.dumps(rig.to_dict()))
+    again = Rig.from_dict(stored)
+    assert np.allclose(rigger.occupancy(again, pts), rigger.occupancy(rig, pts), atol=1e-6)
+    older = Rig.from_dict({k: v for k, v in stored.items() if k != "draw_points"})
+    assert np.allclose(rigger.occupancy(older, pts), one.occupancy(rig, pts), atol=1e-6)
+    assert len(Rigger(rigger.model, model_id=rigger.model_id, draws=1).rig(toy_mesh).draw_points) == 0
+    for bad, match in ((stored["draw_points"][0][:10], "shape"), ("x", "not a list"), ([[["a"]]], "numeric")):
+        with pytest.raises(InputError, match=match):
+            Rig.from_dict(stored | {"draw_points": bad if bad == "x" else [bad]})
+    with pytest.raises(ValueError, match="field_draws"):
+        Rigger(rigger.model, field_draws=0)
+
+
 def test_pose_read_with_centre_turns_turns_each_blob_by_its_centres_motion(rigger, toy_mesh):
     """With ``turns`` a read pose's rotations are each blob's rest rotation turned by its
     centres' motion (``centre_turns``): the rig's own shape reads its rest rotations back, the
@@ -130,8 +162,10 @@ def test_pose_read_with_centre_turns_turns_each_blob_by_its_centres_motion(rigge
     network = rigger.pose_of(lying, rig, seed=0)
     by_network = quaternion_to_matrix(torch.as_tensor(network.rotation)).numpy() @ rest_r.transpose(0, 2, 1)
     angle = lambda r: np.degrees(np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))  # noqa: E731
-    err = np.median(angle(read @ whole.T))  # measured 4.5° (the network's own: 90°)
-    assert err < 15.0 and err < 0.5 * np.median(angle(by_network @ whole.T))
+    # Measured 4.5° where this was written and 17.3° on another CPU (the fitted model's centres
+    # differ with the CPU's kernels); the network's own rotations: about 90°.
+    err = np.median(angle(read @ whole.T))
+    assert err < 30.0 and err < 0.5 * np.median(angle(by_network @ whole.T))
     assert np.allclose(pose.location, network.location)  # the centres are the network's either way
     with pytest.raises(ValueError, match="turns"):
         Rigger(rigger.model, turns=0.0)

@@ -68,6 +68,20 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     assert row["keep_my_mesh"] == was["keep_my_mesh"] and row["blob_skinning"] == was["blob_skinning"]  # measured
     assert after["mean"]["canor"]["iou"] == np.mean([r["canor"]["iou"] for r in after["sequences"].values()])
     assert "--reuse-evaluation" not in (shipped / "toy.md").read_text()  # the card names the command that made it
+    # A card measured under other inference settings (an older card: a field of one draw) keeps
+    # only the unchanged source: the decoded re-pose is measured again, and the protocol says so.
+    assert before["evaluation"]["protocol"]["field_draws"] == 4
+    edited = json.loads((shipped / "toy.json").read_text())
+    edited["evaluation"]["protocol"].pop("field_draws")
+    edited["evaluation"]["sequences"][seq]["canor"]["iou"] = 0.123
+    edited["evaluation"]["sequences"][seq]["source_unchanged"]["iou"] = 0.456
+    (shipped / "toy.json").write_text(json.dumps(edited))
+    assert main(args) == 0
+    assert "kept, with CANOR, blob skinning, keep my mesh measured again" in capsys.readouterr().out
+    after = json.loads((shipped / "toy.json").read_text())["evaluation"]
+    row = after["sequences"][seq]
+    assert row["canor"] == was["canor"] and row["source_unchanged"]["iou"] == 0.456
+    assert after["protocol"] == before["evaluation"]["protocol"]
     # Other settings are another measurement: evaluated afresh.
     assert main([a if a != "32" else "24" for a in args]) == 0
     assert "kept" not in capsys.readouterr().out

@@ -258,11 +258,19 @@ def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | N
         rows[seq.name] = evaluate_sequence(rigger, seq, max_targets, resolution, methods=methods)
         scores = ", ".join(f"{METHOD_NAMES[m]} {r['iou']:.4f}" for m, r in rows[seq.name].items())
         log(f"[eval] {i}/{len(sequences)} {seq.name}: IoU {scores} ({time.perf_counter() - t0:.0f} s)")
-    return {"sequences": rows, "mean": mean_rows(rows), "protocol": {
-        "source": "frame 0", "targets": f"later frames (at most {max_targets})" if max_targets else "all later frames",
-        "iou_points": IOU_POINTS, "iou_cube": "[-1, 1]^3 normalized", "chamfer_points": CHAMFER_POINTS,
-        "mesh_resolution": resolution, "support": rigger.support, "blob_draws": rigger.draws,
-        **({"centre_turns": rigger.turns} if rigger.turns is not None else {})}}
+    return {"sequences": rows, "mean": mean_rows(rows), "protocol": protocol(rigger, max_targets, resolution)}
+
+
+def protocol(rigger: Rigger, max_targets: int | None, resolution: int) -> dict:
+    """How ``evaluate`` measures: the split's frames, the metrics' samples and the inference
+    settings the decoded re-pose depends on (a card measured under another is not reused)."""
+    fields = min(rigger.field_draws, rigger.draws)
+    targets = f"later frames (at most {max_targets})" if max_targets else "all later frames"
+    return {"source": "frame 0", "targets": targets,
+            "iou_points": IOU_POINTS, "iou_cube": "[-1, 1]^3 normalized", "chamfer_points": CHAMFER_POINTS,
+            "mesh_resolution": resolution, "support": rigger.support, "blob_draws": rigger.draws,
+            **({"centre_turns": rigger.turns} if rigger.turns is not None else {}),
+            **({"field_draws": fields} if fields > 1 else {})}
 
 
 def mean_rows(rows: dict[str, dict]) -> dict[str, dict[str, float]]:

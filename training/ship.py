@@ -37,6 +37,7 @@ from canor_core.errors import CanorError
 from canor_core.inference import MODELS_DIR, Normalization
 
 from .evaluate import (
+    METHOD_NAMES,
     EvalFrame,
     EvalSequence,
     evaluate,
@@ -44,6 +45,7 @@ from .evaluate import (
     mean_rows,
     part_shares,
     procedural_identity_frames,
+    protocol,
     run_test_sequences,
 )
 from .geometry import nearest_parts
@@ -232,12 +234,16 @@ def support_line(protocol: dict) -> str:
 
 
 def draws_line(protocol: dict) -> str:
-    """The card's sentence on averaged blobs (an inference deviation), if the protocol used them."""
-    draws = protocol.get("blob_draws", 1)
-    if draws == 1:
-        return ""
-    return (f" Rig and target blobs are the mean of {draws} draws of surface samples (`Rigger.draws`, a "
-            "deviation: one draw's sampling noise moves every blob; docs/experiments/2026-12-14-blob-draws.md).")
+    """The card's sentence on averaged blobs and fields (inference deviations), if the protocol used them."""
+    draws, fields = protocol.get("blob_draws", 1), protocol.get("field_draws", 1)
+    line = "" if draws == 1 else (
+        f" Rig and target blobs are the mean of {draws} draws of surface samples (`Rigger.draws`, a "
+        "deviation: one draw's sampling noise moves every blob; docs/experiments/2026-12-14-blob-draws.md).")
+    if fields > 1:
+        line += (f" The decoded occupancy is the mean of the decoder's with the point features of each of the rig's "
+                 f"first {fields} draws (`Rigger.field_draws`, a deviation: one draw's sampling noise puts fragments "
+                 "into the surface; docs/experiments/2026-12-17-field-draws.md).")
+    return line
 
 
 def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict], result: dict, sanity: dict,
@@ -362,14 +368,17 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
               if reuse_evaluation else None)
     if result is not None:
         # The bake and blob skinning are the add-on's deformation code, which can change while
-        # the weights do not: those columns are always measured again, side by side (the decoded
-        # re-pose and the unchanged source are the weights' and the data's alone).
+        # the weights do not: those columns are always measured again, side by side. The decoded
+        # re-pose is the weights' alone under the same inference settings (the protocol), else it
+        # is measured again too; the unchanged source is the data's alone.
+        again = ("blob_skinning", "keep_my_mesh")
+        if result.get("protocol") != protocol(rigger, max_targets, resolution):
+            again = ("canor", *again)
         log(f"[ship] {name}: the published evaluation measured these weights on this split; kept, "
-            "with blob skinning and keep my mesh measured again")
-        bake = evaluate(rigger, sequences, max_targets, resolution, log=log,
-                        methods=("blob_skinning", "keep_my_mesh"))
-        rows = {seq: row | bake["sequences"][seq] for seq, row in result["sequences"].items()}
-        result = {**result, "sequences": rows, "mean": mean_rows(rows)}
+            f"with {', '.join(METHOD_NAMES[m] for m in again)} measured again")
+        fresh = evaluate(rigger, sequences, max_targets, resolution, log=log, methods=again)
+        rows = {seq: row | fresh["sequences"][seq] for seq, row in result["sequences"].items()}
+        result = {**result, "sequences": rows, "mean": mean_rows(rows), "protocol": fresh["protocol"]}
     else:
         result = evaluate(rigger, sequences, max_targets=max_targets, resolution=resolution, log=log)
     identities = None if cfg.data_dir else procedural_identity_frames(cfg.category, cfg.n_identities)
