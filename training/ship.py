@@ -415,7 +415,10 @@ def reevaluate(models_dir: Path, name: str, n_sequences: int = 2, log=print) -> 
     """Evaluate a published model again on the first test sequences of its card, with the
     card's settings. -> (card's per-sequence numbers, fresh ones), for drift checks."""
     card = json.loads((models_dir / f"{name}.json").read_text())
-    rigger = Rigger.load(models_dir / f"{name}.safetensors")
+    measured = card["evaluation"]["protocol"]  # the inference settings the card was measured with
+    rigger = Rigger.load(models_dir / f"{name}.safetensors", support=measured.get("support"),
+                         draws=measured.get("blob_draws", 1), turns=measured.get("centre_turns"),
+                         field_draws=measured.get("field_draws", 1))
     sequences = run_test_sequences(rigger.metadata["train_config"], log=log, limit=n_sequences)
     fresh = evaluate(rigger, sequences, card["max_targets"], card["resolution"], log=log)["sequences"]
     return {k: card["evaluation"]["sequences"][k] for k in fresh}, fresh
