@@ -26,8 +26,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
-from canor_core.inference import MODELS_DIR  # noqa: E402
-from training.evaluate import evaluate_sequence, run_test_sequences  # noqa: E402
+from training.evaluate import card_test_clips, evaluate_sequence  # noqa: E402
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -55,12 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(variants) < len(parsed) or "skinning" in variants:
         parser.error("variant names must differ from each other and from 'skinning' (the baseline)")
     rigger = Rigger.load(args.model)
-    if args.max_targets is None:
-        card = MODELS_DIR / f"{args.model}.json"
-        args.max_targets = json.loads(card.read_text())["max_targets"] if card.exists() else 6
-    sequences = run_test_sequences(rigger.metadata["train_config"], log=lambda *_: None, limit=args.limit)
-    if args.clips:
-        sequences = [s for s in sequences if any(c in s.name for c in args.clips)]
+    sequences, args.max_targets = card_test_clips(args.model, rigger, args.max_targets, args.limit, args.clips)
     if not sequences:
         parser.error("no test clip to measure (see --clips, --limit)")
     rows: dict[str, dict] = {}
