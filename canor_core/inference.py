@@ -228,6 +228,11 @@ class Rig:
             raise InputError(f"rig data is incomplete or malformed ({exc!r})") from None
 
 
+def _check_draws(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be a positive integer; got {value!r}")
+
+
 def _rig_points(values: Any, what: str, shape: tuple[int, int] | None = None) -> np.ndarray:
     """A rig's stored surface samples, checked (``shape``: the first draw's, which the others
     must match). Shapes: -> (N, 3) or (N, 6) float32"""
@@ -412,9 +417,8 @@ class Rigger:
         ``FIELD_DRAWS``; at most ``draws`` are made, and a rig of fewer gives what it has)."""
         if support is not None and not support > 0:
             raise ValueError(f"support must be positive or None (the decoder alone); got {support!r}")
-        for name, value in (("draws", draws), ("field_draws", field_draws)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer; got {value!r}")
+        _check_draws("draws", draws)
+        _check_draws("field_draws", field_draws)
         if turns is not None and (isinstance(turns, bool) or not isinstance(turns, (int, float)) or not turns > 0):
             raise ValueError(f"turns must be a positive reach (normalized units) or None; got {turns!r}")
         self.draws, self.turns, self.field_draws = draws, turns, field_draws
@@ -497,8 +501,8 @@ class Rigger:
     def _field_draws(self, rig: Rig, draws: int | None = None) -> list[tuple[np.ndarray, torch.Tensor]]:
         """The samples and point features of each draw the field reads (``draws``, default
         ``field_draws``; features cached)."""
-        if draws is not None and (isinstance(draws, bool) or not isinstance(draws, int) or draws < 1):
-            raise ValueError(f"field draws must be a positive integer; got {draws!r}")
+        if draws is not None:
+            _check_draws("field draws", draws)
         more = rig.draw_points[:(draws or self.field_draws) - 1]
         cached = rig._draw_features or []
         if len(cached) < len(more) or any(f.device != self.device for f in cached[:len(more)]):
@@ -529,9 +533,9 @@ class Rigger:
 
     def _decode(self, rig: Rig, posed: Blobs, draws: int | None = None) -> dict:
         """The decoded pose: of one draw, or ``{"draws": [...]}``, one decoded pose per draw."""
-        draws = [self._decode_draw(rig, posed, points, features)
-                 for points, features in self._field_draws(rig, draws)]
-        return draws[0] if len(draws) == 1 else {"draws": draws}
+        decoded = [self._decode_draw(rig, posed, points, features)
+                   for points, features in self._field_draws(rig, draws)]
+        return decoded[0] if len(decoded) == 1 else {"draws": decoded}
 
     def _decode_draw(self, rig: Rig, posed: Blobs, samples: np.ndarray, features: torch.Tensor) -> dict:
         points = torch.from_numpy(np.ascontiguousarray(samples, np.float32))[None].to(self.device)
@@ -631,7 +635,7 @@ class Rigger:
         track = SurfaceTracker(norm.to_normalized(verts), faces, rig.blobs, c=self.cfg.kernel_c, **options)
 
         draws = self.track_draws if draws is None else draws
-        self._field_draws(rig, draws)  # checks draws
+        _check_draws("field draws", draws)
 
         def decoded(posed: Blobs):
             return self.field(self._decode(rig, posed, draws))
