@@ -49,6 +49,17 @@ def mesh_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
     return mesh_data(obj.data)
 
 
+def deforming_armatures(obj: bpy.types.Object) -> list[str]:
+    """What deforms the object by an armature: its enabled Armature modifiers and an Armature
+    parent (a skinned glTF or FBX import has both). CANOR rigs the mesh's own rest shape, and
+    its bake would be deformed by them again. -> descriptions, empty if none"""
+    found = [f"Armature modifier '{m.name}'" for m in obj.modifiers
+             if m.type == "ARMATURE" and m.object is not None and (m.show_viewport or m.show_render)]
+    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
+        found.append(f"armature parent '{obj.parent.name}'")
+    return found
+
+
 def mesh_data(me: bpy.types.Mesh) -> tuple[np.ndarray, np.ndarray]:
     """A mesh datablock's vertices and triangles. -> (V, 3) float64, (F, 3) int32"""
     verts = np.empty(len(me.vertices) * 3, np.float32)
@@ -207,6 +218,11 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     verts, tris = mesh_arrays(obj)
     if rig_of(obj) is not None:
         raise RigError(f"'{obj.name}' already has a CANOR rig; remove it first")
+    armatures = deforming_armatures(obj)
+    if armatures:
+        raise RigError(f"'{obj.name}' is deformed by its {' and '.join(armatures)}: CANOR rigs the mesh's "
+                       "rest shape, and the armature would deform the bake again; remove the armature "
+                       "modifier first (or apply it, to rig the shape as posed)")
     scores = None
     try:
         if model == models.AUTO:
@@ -318,14 +334,16 @@ def export_poses(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os.
     frames = frames or range(scene.frame_start, scene.frame_end + 1)
     doc = {"format": POSES_FORMAT, "version": POSES_VERSION, "model": root.canor.model,
            "model_id": _rig_dict(root)["model_id"], "n_blobs": len(blobs_of(root)),
+           "rest": [list(b.canor.rest_location) for b in blobs_of(root)],
            "frames": [{"frame": f, "pose": pose.to_dict()} for f, pose in frame_poses(scene, root, frames)]}
     with cache.atomic_path(path) as tmp:
         Path(tmp).write_text(json.dumps(doc, indent=1))
     return Path(path)
 
 
-def read_poses(path: str | os.PathLike) -> list[tuple[int, object]]:
-    """Parse a poses file -> [(frame, Pose)]; RigError naming the problem."""
+def read_poses(path: str | os.PathLike, root: bpy.types.Object | None = None) -> list[tuple[int, object]]:
+    """Parse a poses file -> [(frame, Pose)]; RigError naming the problem. With ``root``, the
+    file must also be one exported from a rig of that model and mesh (``check_poses_fit``)."""
     from canor_core import InputError, Pose
 
     try:
@@ -346,7 +364,41 @@ def read_poses(path: str | os.PathLike) -> list[tuple[int, object]]:
         raise RigError(f"{path}: {exc}") from None
     if not out:
         raise RigError(f"{path} has no frames")
+    if root is not None:
+        check_poses_fit(path, doc, root)
     return out
+
+
+# A poses file applies to the rig it came from: blob k of one model (or of one mesh's rig) is
+# not blob k of another, and a pose holds object-space places. Rest blob centres that moved by
+# more than this share of the mesh's extent mean another mesh (re-rigging one mesh with its
+# model and seed moves them by rounding only).
+POSES_REST_TOLERANCE = 0.02
+
+
+def check_poses_fit(path: str | os.PathLike, doc: dict, root: bpy.types.Object) -> None:
+    """RigError unless the poses document ``doc`` (read from ``path``) was exported from a rig
+    of the same model (its ``model_id``) and, where the file records them, the same rest blobs."""
+    rig = _rig_dict(root)
+    made_with = doc.get("model_id")
+    if made_with is not None and made_with != rig["model_id"]:
+        raise RigError(f"{path} was exported from a rig of another model ('{doc.get('model', '?')}', "
+                       f"{made_with}) than rig '{root.name}' ('{root.canor.model}', {rig['model_id']}); "
+                       "rig the mesh with the model the poses were made with")
+    rest = doc.get("rest")
+    if rest is not None:
+        blobs = blobs_of(root)
+        try:
+            rest = np.asarray(rest, np.float64).reshape(len(blobs), 3)
+        except ValueError:
+            raise RigError(f"{path}: \"rest\" holds {np.size(rest) // 3} blob centres, rig '{root.name}' "
+                           f"has {len(blobs)} blobs") from None
+        here = np.array([b.canor.rest_location for b in blobs], np.float64)
+        extent = float(rig.get("normalization", {}).get("extent", 1.0))
+        moved = float(np.abs(here - rest).max()) / max(extent, 1e-12)
+        if not moved <= POSES_REST_TOLERANCE:
+            raise RigError(f"{path} was exported from a rig of another mesh: its rest blob centres differ "
+                           f"from rig '{root.name}''s by up to {moved:.0%} of the mesh's size")
 
 
 # ---------------------------------------------------------------- baking

@@ -93,6 +93,21 @@ def _load_mesh_object(path: Path, name: str | None) -> bpy.types.Object:
     return api.new_mesh_object(bpy.context.scene.collection, path.stem, mesh.vertices, mesh.faces)
 
 
+def _drop_armature(obj: bpy.types.Object) -> None:
+    """Free an imported skinned mesh of its armature (the CLI works on its own copy of the input):
+    CANOR re-poses the mesh's rest shape, and the armature's clip would deform the bake again."""
+    found = api.deforming_armatures(obj)
+    if not found:
+        return
+    for mod in [m for m in obj.modifiers if m.type == "ARMATURE"]:
+        obj.modifiers.remove(mod)
+    if obj.parent is not None and obj.parent.type == "ARMATURE":
+        world = obj.matrix_world.copy()
+        obj.parent = None
+        obj.matrix_world = world
+    print(f"[canor] {obj.name}: dropped its {' and '.join(found)}; re-posing its rest shape")
+
+
 def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str) -> None:
     """The object's evaluated mesh (modifiers and caches applied) at each frame, one file each:
     ``<object>_<frame>.<fmt>``."""
@@ -114,13 +129,15 @@ def repose(argv: list[str]) -> Path:
     """Run a batch job (raises ``api.RigError`` on bad input). -> the written .blend"""
     args = _parser().parse_args(argv)
     mesh_path, out = Path(args.mesh), Path(args.out)
-    poses = api.read_poses(args.poses)
+    api.read_poses(args.poses)  # a bad file fails before the mesh is read
     blend = out / f"{mesh_path.stem}_canor.blend"
     if blend.exists() and not args.overwrite:
         raise api.RigError(f"{blend} exists; pass --overwrite to replace it")
     obj = _load_mesh_object(mesh_path, args.object)
+    _drop_armature(obj)
     scene = bpy.context.scene
     root = api.rig_object(obj, args.model, seed=args.seed)
+    poses = api.read_poses(args.poses, root)  # ... and one made for another model or mesh here
     frames = sorted(f for f, _ in poses)
     for frame, pose in poses:
         api.set_pose(root, pose, frame)

@@ -197,7 +197,7 @@ class CANOR_OT_import_poses(bpy.types.Operator, ImportHelper):
     def execute(self, context):
         try:
             root = _active_rig(context)
-            poses = api.read_poses(self.filepath)
+            poses = api.read_poses(self.filepath, root)
             for frame, pose in poses:
                 api.set_pose(root, pose, frame)
         except Exception as exc:  # noqa: BLE001

@@ -289,6 +289,86 @@ def test_cli_command_fails_with_one_line_on_bad_input(checkpoint, tmp_path, caps
     assert len(err) == 1 and err[0].startswith("canor_repose: error:") and message in err[0]
 
 
+def skin_with_a_bone(sc, obj, offset=(0.5, 0.0, 0.0)) -> bpy.types.Object:
+    """Deform ``obj`` by an armature the way a skinned glTF import does (an Armature parent and
+    modifier, every vertex on one bone), its bone posed ``offset`` away. -> the armature"""
+    arm = bpy.data.objects.new("skeleton", bpy.data.armatures.new("skeleton"))
+    sc.collection.objects.link(arm)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    bone = arm.data.edit_bones.new("bone")
+    bone.head, bone.tail = (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    arm.pose.bones["bone"].location = offset
+    group = obj.vertex_groups.new(name="bone")
+    group.add(list(range(len(obj.data.vertices))), 1.0, "REPLACE")
+    obj.modifiers.new("Armature", "ARMATURE").object = arm
+    obj.parent, obj.parent_type = arm, "ARMATURE"
+    bpy.context.view_layer.objects.active = obj
+    return arm
+
+
+def test_a_skinned_mesh_is_refused_by_rig_and_freed_of_its_armature_by_the_cli(checkpoint, tmp_path, scene):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    move_blob(root, 2, (0.0, 0.1, 0.1), frame=2)
+    sc.frame_end = 2
+    poses = api.export_poses(sc, root, tmp_path / "poses.json")
+    api.remove_rig(root)
+    rest = vertices(obj)
+    skin_with_a_bone(sc, obj)
+    assert np.abs(vertices(obj, evaluated=True) - rest).max() > 0.4  # the bone moves the mesh
+    n = len(bpy.data.objects)
+    with pytest.raises(RuntimeError, match="deformed by its Armature modifier 'Armature' and armature parent"):
+        bpy.ops.canor.rig(model=checkpoint)
+    assert len(bpy.data.objects) == n and len(obj.constraints) == 0
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "skinned.blend"))
+    out = tmp_path / "out"
+    args = ["--mesh", str(tmp_path / "skinned.blend"), "--object", "toy", "--model", checkpoint,
+            "--poses", str(poses), "--out", str(out), "--meshes", "ply"]
+    assert canor_blender.cli.main(args) == 0
+    import trimesh
+
+    first = trimesh.load(out / "frames" / "toy_0001.ply", process=False)  # the rest pose: the mesh as it is
+    assert np.abs(np.asarray(first.vertices) - rest).max() < 1e-4
+    assert not [m for m in bpy.data.objects["toy"].modifiers if m.type == "ARMATURE"]
+
+
+def test_poses_made_for_another_model_or_mesh_are_refused(checkpoint, tmp_path, scene, capsys):
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    move_blob(root, 2, (0.0, 0.1, 0.1), frame=2)
+    sc.frame_end = 2
+    poses = api.export_poses(sc, root, tmp_path / "poses.json")
+    other_model = json.loads(poses.read_text())
+    other_model["model_id"] = "0123456789abcdef"  # what a poses file of another checkpoint records
+    for item in other_model["frames"]:
+        item["pose"]["location"] = (np.asarray(item["pose"]["location"]) + 0.2).tolist()
+    (tmp_path / "other_model.json").write_text(json.dumps(other_model))
+    bpy.context.view_layer.objects.active = root
+
+    def placed():
+        sc.frame_set(2)
+        return np.array([b.matrix_basis for b in api.blobs_of(root)])
+    before = placed()
+    with pytest.raises(RuntimeError, match="another model"):
+        bpy.ops.canor.import_poses(filepath=str(tmp_path / "other_model.json"))
+    assert np.array_equal(placed(), before)
+    assert bpy.ops.canor.import_poses(filepath=str(poses)) == {"FINISHED"}  # its own poses fit
+    moved = toy_rest()
+    moved.vertices += (0.3, 0.0, 0.0)  # the same shape elsewhere in its object space: another mesh
+    moved.export(tmp_path / "moved.ply")
+    toy_rest().export(tmp_path / "toy.ply")
+    for mesh, poses_file, message in [("moved.ply", "poses.json", "another mesh"),
+                                      ("toy.ply", "other_model.json", "another model")]:
+        args = ["--mesh", str(tmp_path / mesh), "--model", checkpoint, "--poses", str(tmp_path / poses_file),
+                "--out", str(tmp_path / "out")]
+        assert canor_blender.cli.main(args) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0]
+        assert not (tmp_path / "out").exists()
+
+
 def test_live_preview_decodes_in_a_worker_and_shows_on_the_main_thread(scene, checkpoint):
     import time
 
