@@ -207,8 +207,8 @@ class Rig:
         return {"format_version": RIG_FORMAT_VERSION, "model_id": self.model_id, "seed": self.seed,
                 "normalization": {"center": list(self.normalization.center),
                                   "extent": self.normalization.extent},
-                "blobs": self.blobs.to_dict(), "points": self.points.tolist()} | (
-                {"draw_points": [p.tolist() for p in self.draw_points]} if self.draw_points else {})
+                "blobs": self.blobs.to_dict(), "points": _float32_lists(self.points)} | (
+                {"draw_points": [_float32_lists(p) for p in self.draw_points]} if self.draw_points else {})
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Rig:
@@ -226,6 +226,13 @@ class Rig:
                        int(data.get("seed", 0)), draws)
         except (KeyError, TypeError) as exc:
             raise InputError(f"rig data is incomplete or malformed ({exc!r})") from None
+
+
+def _float32_lists(array: np.ndarray) -> list[list[float]]:
+    """Rows of float32 values as JSON-ready lists, each at the shortest decimal that reads back
+    as the same float32 (about half the text of the float64 repr, nothing lost)."""
+    array = np.asarray(array, np.float32)
+    return np.array([float(x) for x in array.ravel().astype(str)]).reshape(array.shape).tolist()
 
 
 def _check_draws(name: str, value: Any) -> None:
@@ -658,14 +665,7 @@ class Rigger:
         """Occupancy logits of a decoded pose (``decode``) as a function of normalized points (Q, 3):
         with several draws, the logit of their mean probability."""
         if "draws" in decoded:
-            fields = [self.field(d) for d in decoded["draws"]]
-
-            def mean_logits(points: torch.Tensor) -> torch.Tensor:
-                each = torch.stack([f(points) for f in fields])  # (D, Q)
-                # logit(mean sigmoid(l)) = log mean sigmoid(l) - log mean sigmoid(-l), stable
-                return (torch.nn.functional.logsigmoid(each).logsumexp(0)
-                        - torch.nn.functional.logsigmoid(-each).logsumexp(0))
-            return mean_logits
+            return DrawsField([self.field(d) for d in decoded["draws"]])
         tokens, local, support = decoded["tokens"], decoded.get("local"), decoded.get("support")
 
         def logits(points: torch.Tensor) -> torch.Tensor:
@@ -688,6 +688,23 @@ class Rigger:
             kernels = self.model.blob_weight_sum(posed, part[None])[0]
             out.append(beyond * (1.0 - kernels / SUPPORT_KERNEL).clamp(min=0.0))
         return torch.cat(out)
+
+
+class DrawsField:
+    """The field of several draws: called, the logit of their mean probability (Q, 3) -> (Q,);
+    ``each`` gives every draw's own logits, (Q, 3) -> (D, Q) (how far the draws disagree)."""
+
+    def __init__(self, fields: list[Callable[[torch.Tensor], torch.Tensor]]):
+        self.fields = fields
+
+    def each(self, points: torch.Tensor) -> torch.Tensor:
+        return torch.stack([f(points) for f in self.fields])
+
+    def __call__(self, points: torch.Tensor) -> torch.Tensor:
+        each = self.each(points)  # (D, Q)
+        # logit(mean sigmoid(l)) = log mean sigmoid(l) - log mean sigmoid(-l), stable
+        return (torch.nn.functional.logsigmoid(each).logsumexp(0)
+                - torch.nn.functional.logsigmoid(-each).logsumexp(0))
 
 
 def load(path: str | os.PathLike, device: str | torch.device = "cpu", support: float | None = SUPPORT,

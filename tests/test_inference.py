@@ -173,8 +173,13 @@ def test_pose_read_with_centre_turns_turns_each_blob_by_its_centres_motion(rigge
 
 def test_rig_survives_a_json_round_trip(rigger, toy_mesh):
     rig = rigger.rig(toy_mesh)
-    again = Rig.from_dict(json.loads(json.dumps(rig.to_dict())))
+    text = json.dumps(rig.to_dict())
+    again = Rig.from_dict(json.loads(text))
     assert again._features is None  # recomputed from the stored points
+    # every stored sample reads back bit for bit, at float32's shortest text (not float64's)
+    assert all(np.array_equal(a, b) for a, b in zip((again.points, *again.draw_points),
+                                                    (rig.points, *rig.draw_points), strict=True))
+    assert len(text) < 0.7 * len(json.dumps([rig.points.tolist(), *(p.tolist() for p in rig.draw_points)]))
     ma, mb = rigger.repose(rig, resolution=32), rigger.repose(again, resolution=32)
     assert ma.vertices.shape == mb.vertices.shape
     assert np.abs(ma.vertices - mb.vertices).max() < 1e-5
