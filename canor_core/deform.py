@@ -206,8 +206,7 @@ class SurfaceTracker:
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray | None, rest: Blobs, c: float = 1.0,
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
                  spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
-                 rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None,
-                 draw_tolerance: float | None = None):
+                 rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
         # Vertices at one position (split normals, UV seams, loose pieces that touch: what glTF
@@ -232,9 +231,6 @@ class SurfaceTracker:
         if blend_tolerance is not None and not blend_tolerance > 0:
             raise ValueError(f"blend_tolerance must be positive or None (no gate); got {blend_tolerance!r}")
         self.blend_tolerance = blend_tolerance
-        if draw_tolerance is not None and not draw_tolerance > 0:
-            raise ValueError(f"draw_tolerance must be positive or None (no gate); got {draw_tolerance!r}")
-        self.draw_tolerance = draw_tolerance
         W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) welded points the decoder is asked at; None: all
@@ -286,21 +282,6 @@ class SurfaceTracker:
             norm = step.norm(dim=-1, keepdim=True)
             steps.append(step * (self.max_step / norm.clamp_min(self.max_step)))
         return torch.cat(steps)
-
-    def _disagreement(self, each: Callable[[torch.Tensor], torch.Tensor], p: torch.Tensor) -> torch.Tensor:
-        """How far the draws of a field disagree on where the surface is near each point: the
-        standard deviation of their signed-distance estimates (logit / gradient norm, clamped to
-        the pull's reach). Shapes: (S, 3) -> (S,)"""
-        reach = self.max_step * max(self.iterations, 1)
-        out = []
-        for part in p.split(self.chunk):
-            q = part.detach().clone().requires_grad_(True)
-            with torch.enable_grad():
-                f = each(q)  # (D, Q)
-                grads = [torch.autograd.grad(f[i].sum(), q, retain_graph=i + 1 < len(f))[0] for i in range(len(f))]
-            g = torch.stack(grads).norm(dim=-1).clamp_min(1e-8)  # (D, Q)
-            out.append((f.detach() / g).clamp(-reach, reach).std(0))
-        return torch.cat(out)
 
     def _pull(self, field: Callable[[torch.Tensor], torch.Tensor], start: torch.Tensor) -> torch.Tensor:
         """Newton iterations from ``start`` toward the level set. Shapes: (S, 3) -> (S, 3) displacement"""
@@ -365,11 +346,6 @@ class SurfaceTracker:
             if self.blend_tolerance is not None:
                 spread = blend_spread(self.points[self._sub], w, self.rest, posed, start)  # (S,)
                 pull = pull * (spread / self.blend_tolerance).clamp(max=1.0)[:, None]
-            if self.draw_tolerance is not None and hasattr(field, "each"):
-                # Where the draws of the surface samples disagree on the surface, the decoder
-                # is unsure of it, and its pull is trusted less, to nothing at ``draw_tolerance``.
-                unsure = self._disagreement(field.each, start)  # (S,)
-                pull = pull * (1.0 - unsure / self.draw_tolerance).clamp(min=0.0)[:, None]
             correction = torch.from_numpy(np.ascontiguousarray(self._spread(pull), np.float32))
             if self.rest_pull is not None and self.motion_scale:
                 # Only where the blobs moved the mesh: elsewhere the pose did not change the
