@@ -61,6 +61,42 @@ def test_a_bake_that_moves_nothing_scores_exactly_what_blob_skinning_scores(mode
     assert tracked["keep_my_mesh"]["cd_l1"] != skin_only["keep_my_mesh"]["cd_l1"]  # the tracker moved it
 
 
+def test_iou_points_are_drawn_per_target_in_a_tight_box_holding_every_shape_whatever_is_measured(model, monkeypatch):
+    """DESIGN.md: IoU at points uniform in the padded union of the shapes' boxes (the cube's
+    expectation, far less noise), the same points for every method and whichever are measured."""
+    import training.evaluate as ev
+    from training.metrics import BOX_PAD, union_box_points
+
+    drawn = []
+
+    def spy(*sets, **kw):
+        drawn.append((sets, union_box_points(*sets, **kw)))
+        return drawn[-1][1]
+    monkeypatch.setattr(ev, "union_box_points", spy)
+    seq = procedural_test_sequences("laptop", 5, sequences_per_identity=1, max_frames=3, mesh_res=64)[0]
+    rigger = Rigger(model)
+    evaluate_sequence(rigger, seq, 2, 32)
+    every = list(drawn)
+    drawn.clear()
+    evaluate_sequence(rigger, seq, 2, 32, methods=("blob_skinning",))
+    assert len(every) == 2 and all(np.array_equal(a[1], b[1]) for a, b in zip(every, drawn, strict=True))
+    assert not np.array_equal(every[0][1], every[1][1])  # one draw per target
+    norm = ev.Normalization.of_points(np.asarray(seq.frames[0].mesh.vertices))
+    for t, (sets, points) in zip((1, 2), every, strict=True):
+        lo, hi = points.min(0), points.max(0)
+        target = norm.to_normalized(seq.frames[t].mesh.vertices)
+        for shape in [s for s in (target, norm.to_normalized(seq.frames[0].mesh.vertices), *sets) if len(s)]:
+            assert (shape.min(0) >= lo - 1e-3).all() and (shape.max(0) <= hi + 1e-3).all()
+        assert np.prod(hi - lo) < 0.5 * 8.0  # far tighter than the [-1, 1]^3 cube
+    # Keep my mesh, not in the box's sets, stays within the pad of the skinned mesh it starts from.
+    source = seq.frames[0].mesh
+    rig = rigger.rig(source)
+    track = rigger.tracker(rig, source.vertices, source.faces)
+    pose = rigger.pose_of(seq.frames[2].mesh, rig)
+    skinned = blob_skinning(norm.to_normalized(source.vertices), rig.blobs, rigger.posed_blobs(rig, pose).to("cpu"))
+    assert np.linalg.norm(norm.to_normalized(track(pose)) - skinned, axis=1).max() < BOX_PAD
+
+
 def test_skin_parts_name_the_dominant_bone_of_the_nearest_weighted_vertex():
     from training.evaluate import EvalFrame, SkinParts
 

@@ -1,8 +1,7 @@
 import numpy as np
 
 from canor_core.shapes import sphere_sdf
-from training.gauges import union_box_points
-from training.metrics import iou_points, volumetric_iou
+from training.metrics import iou_points, union_box_points, volumetric_iou
 
 
 def test_union_box_iou_has_the_cubes_expectation_and_far_less_noise():

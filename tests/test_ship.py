@@ -82,6 +82,18 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     row = after["sequences"][seq]
     assert row["canor"] == was["canor"] and row["source_unchanged"]["iou"] == 0.456
     assert after["protocol"] == before["evaluation"]["protocol"]
+    # A card whose metrics were measured otherwise (an older card: IoU points in the [-1, 1]^3
+    # cube) is measured again whole, the unchanged source too.
+    edited = json.loads((shipped / "toy.json").read_text())
+    edited["evaluation"]["protocol"].pop("iou_box")
+    edited["evaluation"]["protocol"]["iou_cube"] = "[-1, 1]^3 normalized"
+    edited["evaluation"]["sequences"][seq]["source_unchanged"]["iou"] = 0.456
+    (shipped / "toy.json").write_text(json.dumps(edited))
+    assert main(args) == 0
+    assert "kept" not in capsys.readouterr().out
+    after = json.loads((shipped / "toy.json").read_text())["evaluation"]
+    assert after["sequences"][seq]["source_unchanged"] == was["source_unchanged"]
+    assert after["protocol"] == before["evaluation"]["protocol"]
     # Other settings are another measurement: evaluated afresh.
     assert main([a if a != "32" else "24" for a in args]) == 0
     assert "kept" not in capsys.readouterr().out

@@ -34,13 +34,16 @@ from canor_core.inference import Normalization, surface_samples
 
 from .data import SampleSpec, sdf_frame_mesh
 from .geometry import nearest_parts, winding_inside
-from .metrics import CHAMFER_POINTS, IOU_POINTS, chamfer, iou_points, volumetric_iou
+from .metrics import BOX_PAD, CHAMFER_POINTS, IOU_POINTS, chamfer, union_box_points, volumetric_iou
 from .procedural import CATEGORIES, longest_test_sequences, split_identities
 
 METHODS = ("canor", "source_unchanged", "blob_skinning", "keep_my_mesh")
 METHOD_NAMES = {"canor": "CANOR", "source_unchanged": "source unchanged", "blob_skinning": "blob skinning",
                 "keep_my_mesh": "keep my mesh"}
 METRICS = ("iou", "cd_l1", "cd_l2")
+# Where each target's IoU points are drawn (normalized space; the same for every method).
+IOU_BOX = (f"per target, uniform in the union of the bounding boxes of the target, the source, the skinned "
+           f"mesh and the decoded shape (occupancy > 0.5 on a 24^3 lattice), padded by {BOX_PAD}")
 
 
 @dataclass
@@ -212,32 +215,36 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         raise ValueError(f"unknown methods {unknown} (known: {', '.join(METHODS)})")
     source = seq.frames[0]
     norm = Normalization.of_points(np.asarray(source.mesh.vertices))
-    probe = iou_points(IOU_POINTS, seed)  # normalized space
-    probe_obj = norm.to_object(probe)
     rig = rigger.rig(source.mesh, seed=seed)
-    if "source_unchanged" in methods:
-        src_inside = source.inside(probe_obj)
-        src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))
     rest_verts = norm.to_normalized(source.mesh.vertices)
+    if "source_unchanged" in methods:
+        src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))
     if "keep_my_mesh" in methods:
         track = rigger.tracker(rig, source.mesh.vertices, source.mesh.faces, **(tracker_options or {}))
     targets = target_frames(len(seq.frames), max_targets)
     per_method: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS if m in methods}
     for t in targets:
         target = seq.frames[t]
-        true_inside = target.inside(probe_obj)
         true_surface = norm.to_normalized(surface_samples(target.mesh, CHAMFER_POINTS, seed + 2 + t))
         pose = rigger.pose_of(target.mesh, rig, seed=seed)
+        posed = rigger.posed_blobs(rig, pose).to("cpu")
+        skinned = trimesh.Trimesh(blob_skinning(rest_verts, rig.blobs, posed), source.mesh.faces, process=False)
+        # The IoU points of this target, the same whichever methods are measured: uniform in a box
+        # holding the target, the source, the skinned mesh (keep my mesh moves it by at most two
+        # clamped steps, less than the pad) and where the decoder puts occupancy (DESIGN.md).
+        decoded = rigger.decode(rig, pose)
+        probe = union_box_points(norm.to_normalized(target.mesh.vertices), rest_verts, skinned.vertices,
+                                 decoded_points(rigger, rig, pose, decoded), n=IOU_POINTS, seed=(seed, t))
+        true_inside = target.inside(norm.to_object(probe))
         if "canor" in methods:
-            pred_inside = rigger.occupancy(rig, probe_obj, decoded=rigger.decode(rig, pose)) > 0.5
+            pred_inside = rigger.occupancy(rig, norm.to_object(probe), decoded=decoded) > 0.5
             mesh = rigger.repose(rig, pose, resolution=resolution)
             pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, seed + 3)) if len(mesh.faces)
                             else np.zeros((0, 3)))
             per_method["canor"].append(_scores(pred_inside, pred_surface, true_inside, true_surface))
         if "source_unchanged" in methods:
-            per_method["source_unchanged"].append(_scores(src_inside, src_surface, true_inside, true_surface))
-        skinned = trimesh.Trimesh(blob_skinning(rest_verts, rig.blobs, rigger.posed_blobs(rig, pose).to("cpu")),
-                                  source.mesh.faces, process=False)
+            per_method["source_unchanged"].append(_scores(source.inside(norm.to_object(probe)), src_surface,
+                                                          true_inside, true_surface))
         # The bake is scored on the draw of surface samples skinning is scored on (one seed: the same
         # faces and barycentric points of one mesh), so a bake that moved nothing scores what skinning
         # does, and the two columns differ by what the bake moved, not by two draws' sampling noise.
@@ -255,6 +262,16 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
     keys = {m: (rows[0] if rows else dict.fromkeys(METRICS)) for m, rows in per_method.items()}
     return {m: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys[m]}
             | {"targets": len(rows)} for m, rows in per_method.items()}
+
+
+def decoded_points(rigger: Rigger, rig, pose, decoded: dict | None = None, res: int = 24) -> np.ndarray:
+    """Where the decoded shape is: the points of a ``res``³ lattice over the decoder's cube with
+    occupancy above 0.5 (normalized space), so that an IoU box also holds what the decoder adds
+    (floaters, filled gaps). ``decoded``: the pose's ``Rigger.decode``, if at hand. Shapes: -> (M, 3)"""
+    h = rigger.cfg.half_extent
+    axis = np.linspace(-h, h, res)
+    lattice = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    return lattice[rigger.occupancy(rig, rig.normalization.to_object(lattice), pose, decoded) > 0.5]
 
 
 def _fold_fraction(mesh: trimesh.Trimesh, reference: trimesh.Trimesh) -> float:
@@ -283,10 +300,15 @@ def protocol(rigger: Rigger, max_targets: int | None, resolution: int) -> dict:
     fields = min(rigger.field_draws, rigger.draws)
     targets = f"later frames (at most {max_targets})" if max_targets else "all later frames"
     return {"source": "frame 0", "targets": targets,
-            "iou_points": IOU_POINTS, "iou_cube": "[-1, 1]^3 normalized", "chamfer_points": CHAMFER_POINTS,
+            "iou_points": IOU_POINTS, "iou_box": IOU_BOX, "chamfer_points": CHAMFER_POINTS,
             "mesh_resolution": resolution, "support": rigger.support, "blob_draws": rigger.draws,
             **({"centre_turns": rigger.turns} if rigger.turns is not None else {}),
             **({"field_draws": fields} if fields > 1 else {})}
+
+
+# The protocol's keys that every column depends on (the rest are inference settings, which only
+# the decoded re-pose depends on): a card measured under other ones is measured again whole.
+METRIC_KEYS = ("source", "targets", "iou_points", "iou_box", "chamfer_points")
 
 
 def mean_rows(rows: dict[str, dict]) -> dict[str, dict[str, float]]:

@@ -30,30 +30,17 @@ from canor_core import Rigger
 from canor_core.deform import blob_skinning
 from canor_core.inference import Normalization
 
-from .evaluate import EvalSequence, part_shares, procedural_frame
+from .evaluate import EvalSequence, decoded_points, part_shares, procedural_frame
 from .geometry import winding_inside
-from .metrics import volumetric_iou
+from .metrics import BOX_PAD, union_box_points, volumetric_iou
 from .procedural import CATEGORIES
 
 GAUGE_POINTS = 100_000
-BOX_PAD = 0.05
 
 
-def union_box_points(*sets: np.ndarray, n: int, seed: int, pad: float = BOX_PAD) -> np.ndarray:
-    """Points uniform in the union of point sets' bounding boxes, padded by ``pad``.
-    Shapes: sets (Ni, 3) ... -> (n, 3)"""
-    both = np.concatenate([s for s in sets if len(s)])
-    lo, hi = both.min(0) - pad, both.max(0) + pad
-    return np.random.default_rng(seed).uniform(lo, hi, (n, 3))
-
-
-def _predicted_points(rigger: Rigger, rig, pose, res: int = 24) -> np.ndarray:
-    """Where the decoded shape is, on a coarse lattice over the decoder's cube (object space),
-    so that the IoU box also holds what the prediction adds (floaters, filled gaps)."""
-    h = rigger.cfg.half_extent
-    axis = np.linspace(-h, h, res)
-    lattice = rig.normalization.to_object(np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3))
-    return lattice[rigger.occupancy(rig, lattice, pose) > 0.5]
+def _predicted_points(rigger: Rigger, rig, pose) -> np.ndarray:
+    """``decoded_points`` in object space."""
+    return rig.normalization.to_object(decoded_points(rigger, rig, pose))
 
 
 def rest_points(rigger: Rigger, rig, vertices: np.ndarray, norm: Normalization, n: int = GAUGE_POINTS,

@@ -1,7 +1,10 @@
 """The paper's metrics, exactly as ../shared/DESIGN.md defines them.
 
-* IoU: points uniform in [-1, 1]³ (wider than the decoder's volume, so a shape reaching past
-  it is still judged), inside/outside of prediction against ground truth, |A∩B| / |A∪B|.
+* IoU: inside/outside of prediction against ground truth, |A∩B| / |A∪B|, at points uniform in
+  a box that holds both shapes: the union of their bounding boxes padded by ``BOX_PAD``
+  (``union_box_points``). The estimate's expectation is the same in any box that holds both
+  (e.g. the [-1, 1]³ cube of ``iou_points``); its noise is far lower, since a quadruped fills
+  about 1 % of the cube and most of a tight box.
 * CD-L1 / CD-L2: points sampled on both surfaces, nearest neighbours in Euclidean distance;
   the L1 (resp. Euclidean) norm of each nearest-neighbour offset, averaged per direction,
   then ½·(mean a→b + mean b→a).
@@ -9,7 +12,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -17,6 +20,7 @@ from scipy.spatial import cKDTree
 IOU_POINTS = 100_000
 CHAMFER_POINTS = 100_000
 IOU_BOUND = 1.0
+BOX_PAD = 0.05  # normalized units: the IoU box's margin around the shapes it holds
 
 Inside = Callable[[np.ndarray], np.ndarray]  # points (Q, 3) -> bool (Q,)
 
@@ -24,6 +28,14 @@ Inside = Callable[[np.ndarray], np.ndarray]  # points (Q, 3) -> bool (Q,)
 def iou_points(n: int = IOU_POINTS, seed: int = 0, bound: float = IOU_BOUND) -> np.ndarray:
     """The fixed, seeded IoU probe points. Shapes: -> (n, 3)"""
     return np.random.default_rng(seed).uniform(-bound, bound, (n, 3))
+
+
+def union_box_points(*sets: np.ndarray, n: int, seed: int | Sequence[int], pad: float = BOX_PAD) -> np.ndarray:
+    """Points uniform in the union of point sets' bounding boxes, padded by ``pad`` (the IoU
+    points of two shapes: pass at least their vertices). Shapes: sets (Ni, 3) ... -> (n, 3)"""
+    both = np.concatenate([s for s in sets if len(s)])
+    lo, hi = both.min(0) - pad, both.max(0) + pad
+    return np.random.default_rng(seed).uniform(lo, hi, (n, 3))
 
 
 def volumetric_iou(pred_inside: np.ndarray, true_inside: np.ndarray) -> float:

@@ -38,6 +38,7 @@ from canor_core.inference import MODELS_DIR, Normalization
 
 from .evaluate import (
     METHOD_NAMES,
+    METRIC_KEYS,
     EvalFrame,
     EvalSequence,
     evaluate,
@@ -338,9 +339,10 @@ Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}{dr
 
 
 def published_evaluation(models_dir: Path, name: str, weights_sha256: str, sequences: list[EvalSequence],
-                         max_targets: int | None, resolution: int) -> dict | None:
+                         max_targets: int | None, resolution: int, measured_by: dict | None = None) -> dict | None:
     """The evaluation on the published card of ``name`` if it measured these very weights on
-    this test split with these settings, else None."""
+    this test split with these settings (and, given the protocol ``measured_by``, the same
+    metrics: ``METRIC_KEYS``), else None."""
     path = models_dir / f"{name}.json"
     if not path.exists():
         return None
@@ -348,6 +350,9 @@ def published_evaluation(models_dir: Path, name: str, weights_sha256: str, seque
     same = (card.get("weights_sha256") == weights_sha256 and card.get("max_targets") == max_targets
             and card.get("resolution") == resolution
             and list(card["evaluation"]["sequences"]) == [s.name for s in sequences])
+    if same and measured_by is not None:
+        was = card["evaluation"].get("protocol", {})
+        same = all(was.get(k) == measured_by.get(k) for k in METRIC_KEYS)
     return card["evaluation"] if same else None
 
 
@@ -364,7 +369,8 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     ckpt = Path(cfg.out_dir) / "checkpoint.safetensors"
     rigger = Rigger.load(ckpt)
     sequences = run_test_sequences(cfg.to_dict(), log=log)
-    result = (published_evaluation(models_dir, name, summary["weights_sha256"], sequences, max_targets, resolution)
+    result = (published_evaluation(models_dir, name, summary["weights_sha256"], sequences, max_targets, resolution,
+                                   protocol(rigger, max_targets, resolution))
               if reuse_evaluation else None)
     if result is not None:
         # The bake and blob skinning are the add-on's deformation code, which can change while
