@@ -92,6 +92,17 @@ wrong = json.loads(Path(poses).read_text())
 for f in wrong["frames"]:
     f["pose"] = {k: v[:-1] for k, v in f["pose"].items()}
 (work / "wrong.json").write_text(json.dumps(wrong))
+# glTF is Y-up: Blender's importer turns it Z-up, so the .glb's object space is not the .obj's and
+# its poses come from a rig of the imported .glb (those of the .obj are refused for it).
+bpy.ops.wm.read_homefile(use_empty=True)
+bpy.ops.import_scene.gltf(filepath=str(work / "toy.glb"))
+glb_root = api.rig_object(next(o for o in bpy.context.scene.objects if o.type == "MESH"), checkpoint)
+blob = next(c for c in glb_root.children if c.canor.role == "BLOB")
+for frame, dz in ((1, 0.0), (3, 0.1)):
+    blob.location.z += dz
+    blob.keyframe_insert("location", frame=frame)
+bpy.context.scene.frame_start, bpy.context.scene.frame_end = 1, 3
+glb_poses = api.export_poses(bpy.context.scene, glb_root, work / "glb_poses.json")
 (work / "not_a_mesh.obj").write_text("this is not a mesh\n")
 (work / "corrupt.safetensors").write_bytes(b"\0" * 100)
 out = {}
@@ -110,7 +121,8 @@ def run(name, mesh_file, model=checkpoint, poses_file=poses, extra=()):
 
 run("obj", work / "toy.obj")
 run("ply", work / "toy.ply")
-run("glb", work / "toy.glb")
+run("glb", work / "toy.glb", poses_file=glb_poses)
+run("glb_with_obj_poses", work / "toy.glb")
 run("blend", work / "toy_scene.blend", extra=("--object", "toy"))
 run("missing", work / "nothing.obj")
 run("not_a_mesh", work / "not_a_mesh.obj")
@@ -142,7 +154,8 @@ def test_installed_cli_reposes_every_input_kind_and_refuses_bad_input(tmp_path, 
         assert out[kind]["rc"] == 0, (kind, out[kind])
         assert f"{stem}_canor.blend" in out[kind]["written"] and any(n.endswith(".pc2") for n in out[kind]["written"])
     for kind, message in (("missing", "mesh file not found"), ("not_a_mesh", "no triangle mesh"),
-                          ("wrong_blobs", "blobs"), ("corrupt_model", "corrupt.safetensors")):
+                          ("wrong_blobs", "blobs"), ("corrupt_model", "corrupt.safetensors"),
+                          ("glb_with_obj_poses", "exported from a rig of another mesh")):
         assert out[kind]["rc"] == 1, (kind, out[kind])
         assert len(out[kind]["err"]) == 1 and out[kind]["err"][0].startswith("canor_repose: error:"), out[kind]
         assert message in out[kind]["err"][0], out[kind]
