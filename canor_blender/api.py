@@ -50,9 +50,9 @@ def mesh_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
 
 
 def deforming_armatures(obj: bpy.types.Object) -> list[str]:
-    """What deforms the object by an armature: its enabled Armature modifiers and an Armature
-    parent (a skinned glTF or FBX import has both). CANOR rigs the mesh's own rest shape, and
-    its bake would be deformed by them again. -> descriptions, empty if none"""
+    """What deforms the object by an armature: its enabled Armature modifiers (a skinned glTF
+    or FBX import has one) and an Armature-type parent. CANOR rigs the mesh's own rest shape,
+    and its bake would be deformed by them again. -> descriptions, empty if none"""
     found = [f"Armature modifier '{m.name}'" for m in obj.modifiers
              if m.type == "ARMATURE" and m.object is not None and (m.show_viewport or m.show_render)]
     if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
@@ -220,9 +220,12 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
         raise RigError(f"'{obj.name}' already has a CANOR rig; remove it first")
     armatures = deforming_armatures(obj)
     if armatures:
+        fix = ("remove the Armature modifier (or apply it, to rig the shape as posed)"
+               if any(a.startswith("Armature modifier") for a in armatures) else "")
+        if any(a.startswith("armature parent") for a in armatures):
+            fix += (" and " if fix else "") + "clear the armature parent (Alt P, keep transform)"
         raise RigError(f"'{obj.name}' is deformed by its {' and '.join(armatures)}: CANOR rigs the mesh's "
-                       "rest shape, and the armature would deform the bake again; remove the armature "
-                       "modifier first (or apply it, to rig the shape as posed)")
+                       f"rest shape, and the armature would deform the bake again; {fix} first")
     scores = None
     try:
         if model == models.AUTO:
@@ -334,7 +337,7 @@ def export_poses(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os.
     frames = frames or range(scene.frame_start, scene.frame_end + 1)
     doc = {"format": POSES_FORMAT, "version": POSES_VERSION, "model": root.canor.model,
            "model_id": _rig_dict(root)["model_id"], "n_blobs": len(blobs_of(root)),
-           "rest": [list(b.canor.rest_location) for b in blobs_of(root)],
+           "seed": _rig_dict(root).get("seed", 0), "rest": [list(b.canor.rest_location) for b in blobs_of(root)],
            "frames": [{"frame": f, "pose": pose.to_dict()} for f, pose in frame_poses(scene, root, frames)]}
     with cache.atomic_path(path) as tmp:
         Path(tmp).write_text(json.dumps(doc, indent=1))
@@ -385,20 +388,26 @@ def check_poses_fit(path: str | os.PathLike, doc: dict, root: bpy.types.Object) 
         raise RigError(f"{path} was exported from a rig of another model ('{doc.get('model', '?')}', "
                        f"{made_with}) than rig '{root.name}' ('{root.canor.model}', {rig['model_id']}); "
                        "rig the mesh with the model the poses were made with")
+    if "seed" in doc and doc["seed"] != rig.get("seed", 0):
+        raise RigError(f"{path} was exported from a rig made with seed {doc['seed']}, rig '{root.name}' with "
+                       f"seed {rig.get('seed', 0)}: its blobs differ; rig the mesh with seed {doc['seed']}")
     rest = doc.get("rest")
     if rest is not None:
         blobs = blobs_of(root)
         try:
-            rest = np.asarray(rest, np.float64).reshape(len(blobs), 3)
-        except ValueError:
-            raise RigError(f"{path}: \"rest\" holds {np.size(rest) // 3} blob centres, rig '{root.name}' "
-                           f"has {len(blobs)} blobs") from None
+            rest = np.asarray(rest, np.float64)
+        except (TypeError, ValueError):
+            rest = None
+        if rest is None or rest.shape != (len(blobs), 3):
+            raise RigError(f"{path}: \"rest\" is not the rest centres of {len(blobs)} blobs, one [x, y, z] "
+                           f"each, as rig '{root.name}' has")
         here = np.array([b.canor.rest_location for b in blobs], np.float64)
         extent = float(rig.get("normalization", {}).get("extent", 1.0))
         moved = float(np.abs(here - rest).max()) / max(extent, 1e-12)
         if not moved <= POSES_REST_TOLERANCE:
-            raise RigError(f"{path} was exported from a rig of another mesh: its rest blob centres differ "
-                           f"from rig '{root.name}''s by up to {moved:.0%} of the mesh's size")
+            raise RigError(f"{path} was exported from a rig of another mesh (or of this one in another object "
+                           f"space, e.g. imported with an axis conversion): its rest blob centres differ from "
+                           f"those of rig '{root.name}' by up to {moved:.0%} of the mesh's size")
 
 
 # ---------------------------------------------------------------- baking

@@ -101,7 +101,7 @@ def _drop_armature(obj: bpy.types.Object) -> None:
         return
     for mod in [m for m in obj.modifiers if m.type == "ARMATURE"]:
         obj.modifiers.remove(mod)
-    if obj.parent is not None and obj.parent.type == "ARMATURE":
+    if obj.parent is not None and obj.parent.type == "ARMATURE" and obj.parent_type == "ARMATURE":
         world = obj.matrix_world.copy()
         obj.parent = None
         obj.matrix_world = world

@@ -253,12 +253,17 @@ def test_preview_decodes_the_current_pose(scene, checkpoint):
     assert all(c.canor.role != "PREVIEW" for c in root.children)
 
 
-def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene):
-    sc, obj = scene
+def exported_poses(sc, obj, checkpoint, path):
+    """Rig ``obj``, move a blob at frame 2 and export frames 1-2 to ``path``. -> (root, path)"""
     root = api.rig_object(obj, checkpoint)
     move_blob(root, 2, (0.0, 0.1, 0.1), frame=2)
     sc.frame_end = 2
-    poses = api.export_poses(sc, root, tmp_path / "poses.json")
+    return root, api.export_poses(sc, root, path)
+
+
+def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene):
+    sc, obj = scene
+    root, poses = exported_poses(sc, obj, checkpoint, tmp_path / "poses.json")
     toy_rest().export(tmp_path / "toy.ply")
     out = tmp_path / "out"
     args = ["--mesh", str(tmp_path / "toy.ply"), "--model", checkpoint, "--poses", str(poses),
@@ -308,25 +313,26 @@ def skin_with_a_bone(sc, obj, offset=(0.5, 0.0, 0.0)) -> bpy.types.Object:
     return arm
 
 
-def test_a_skinned_mesh_is_refused_by_rig_and_freed_of_its_armature_by_the_cli(checkpoint, tmp_path, scene):
+def test_a_skinned_mesh_is_refused_by_rig_and_freed_of_its_armature_by_the_cli(checkpoint, tmp_path, scene,
+                                                                                 capsys):
     sc, obj = scene
-    root = api.rig_object(obj, checkpoint)
-    move_blob(root, 2, (0.0, 0.1, 0.1), frame=2)
-    sc.frame_end = 2
-    poses = api.export_poses(sc, root, tmp_path / "poses.json")
+    root, poses = exported_poses(sc, obj, checkpoint, tmp_path / "poses.json")
     api.remove_rig(root)
     rest = vertices(obj)
     skin_with_a_bone(sc, obj)
     assert np.abs(vertices(obj, evaluated=True) - rest).max() > 0.4  # the bone moves the mesh
     n = len(bpy.data.objects)
-    with pytest.raises(RuntimeError, match="deformed by its Armature modifier 'Armature' and armature parent"):
+    with pytest.raises(RuntimeError, match="deformed by its Armature modifier 'Armature' and armature parent "
+                       "'skeleton'.*remove the Armature modifier .* and clear the armature parent"):
         bpy.ops.canor.rig(model=checkpoint)
     assert len(bpy.data.objects) == n and len(obj.constraints) == 0
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "skinned.blend"))
     out = tmp_path / "out"
     args = ["--mesh", str(tmp_path / "skinned.blend"), "--object", "toy", "--model", checkpoint,
             "--poses", str(poses), "--out", str(out), "--meshes", "ply"]
+    capsys.readouterr()
     assert canor_blender.cli.main(args) == 0
+    assert "toy: dropped its Armature modifier 'Armature' and armature parent 'skeleton'" in capsys.readouterr().out
     import trimesh
 
     first = trimesh.load(out / "frames" / "toy_0001.ply", process=False)  # the rest pose: the mesh as it is
@@ -336,10 +342,7 @@ def test_a_skinned_mesh_is_refused_by_rig_and_freed_of_its_armature_by_the_cli(c
 
 def test_poses_made_for_another_model_or_mesh_are_refused(checkpoint, tmp_path, scene, capsys):
     sc, obj = scene
-    root = api.rig_object(obj, checkpoint)
-    move_blob(root, 2, (0.0, 0.1, 0.1), frame=2)
-    sc.frame_end = 2
-    poses = api.export_poses(sc, root, tmp_path / "poses.json")
+    root, poses = exported_poses(sc, obj, checkpoint, tmp_path / "poses.json")
     other_model = json.loads(poses.read_text())
     other_model["model_id"] = "0123456789abcdef"  # what a poses file of another checkpoint records
     for item in other_model["frames"]:
@@ -353,6 +356,12 @@ def test_poses_made_for_another_model_or_mesh_are_refused(checkpoint, tmp_path, 
     before = placed()
     with pytest.raises(RuntimeError, match="another model"):
         bpy.ops.canor.import_poses(filepath=str(tmp_path / "other_model.json"))
+    assert np.array_equal(placed(), before)
+    for key, value, message in [("seed", 7, "seed 7"), ("rest", [[0.0, 0.0]], "not the rest centres"),
+                                ("rest", {"x": 1}, "not the rest centres"), ("rest", "abc", "not the rest centres")]:
+        (tmp_path / "bad.json").write_text(json.dumps(json.loads(poses.read_text()) | {key: value}))
+        with pytest.raises(RuntimeError, match=message):
+            bpy.ops.canor.import_poses(filepath=str(tmp_path / "bad.json"))
     assert np.array_equal(placed(), before)
     assert bpy.ops.canor.import_poses(filepath=str(poses)) == {"FINISHED"}  # its own poses fit
     moved = toy_rest()

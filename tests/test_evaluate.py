@@ -95,6 +95,11 @@ def test_iou_points_are_drawn_per_target_in_a_tight_box_holding_every_shape_what
     pose = rigger.pose_of(seq.frames[2].mesh, rig)
     skinned = blob_skinning(norm.to_normalized(source.vertices), rig.blobs, rigger.posed_blobs(rig, pose).to("cpu"))
     assert np.linalg.norm(norm.to_normalized(track(pose)) - skinned, axis=1).max() < BOX_PAD
+    # ... and tracker options that move it farther are refused, not scored on part of the mesh.
+    with pytest.raises(ValueError, match="left .* IoU box"):
+        evaluate_sequence(rigger, seq, 2, 32, methods=("keep_my_mesh",),
+                          tracker_options={"max_step": 0.5, "iterations": 4, "rest_tolerance": None,
+                                           "motion_scale": 0.0})
 
 
 def test_skin_parts_name_the_dominant_bone_of_the_nearest_weighted_vertex():

@@ -68,32 +68,21 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     assert row["keep_my_mesh"] == was["keep_my_mesh"] and row["blob_skinning"] == was["blob_skinning"]  # measured
     assert after["mean"]["canor"]["iou"] == np.mean([r["canor"]["iou"] for r in after["sequences"].values()])
     assert "--reuse-evaluation" not in (shipped / "toy.md").read_text()  # the card names the command that made it
-    # A card measured under other inference settings (an older card: a field of one draw) keeps
-    # only the unchanged source: the decoded re-pose is measured again, and the protocol says so.
+    # A card measured under another protocol (older cards: a field of one draw, IoU points in
+    # the [-1, 1]^3 cube) is measured again whole: the inference settings place the IoU points too.
     assert before["evaluation"]["protocol"]["field_draws"] == 4
-    edited = json.loads((shipped / "toy.json").read_text())
-    edited["evaluation"]["protocol"].pop("field_draws")
-    edited["evaluation"]["sequences"][seq]["canor"]["iou"] = 0.123
-    edited["evaluation"]["sequences"][seq]["source_unchanged"]["iou"] = 0.456
-    (shipped / "toy.json").write_text(json.dumps(edited))
-    assert main(args) == 0
-    assert "kept, with CANOR, blob skinning, keep my mesh measured again" in capsys.readouterr().out
-    after = json.loads((shipped / "toy.json").read_text())["evaluation"]
-    row = after["sequences"][seq]
-    assert row["canor"] == was["canor"] and row["source_unchanged"]["iou"] == 0.456
-    assert after["protocol"] == before["evaluation"]["protocol"]
-    # A card whose metrics were measured otherwise (an older card: IoU points in the [-1, 1]^3
-    # cube) is measured again whole, the unchanged source too.
-    edited = json.loads((shipped / "toy.json").read_text())
-    edited["evaluation"]["protocol"].pop("iou_box")
-    edited["evaluation"]["protocol"]["iou_cube"] = "[-1, 1]^3 normalized"
-    edited["evaluation"]["sequences"][seq]["source_unchanged"]["iou"] = 0.456
-    (shipped / "toy.json").write_text(json.dumps(edited))
-    assert main(args) == 0
-    assert "kept" not in capsys.readouterr().out
-    after = json.loads((shipped / "toy.json").read_text())["evaluation"]
-    assert after["sequences"][seq]["source_unchanged"] == was["source_unchanged"]
-    assert after["protocol"] == before["evaluation"]["protocol"]
+    for change in ({"field_draws": None}, {"iou_box": None, "iou_cube": "[-1, 1]^3 normalized"}):
+        edited = json.loads((shipped / "toy.json").read_text())
+        protocol = edited["evaluation"]["protocol"]
+        for key, value in change.items():
+            protocol.pop(key) if value is None else protocol.update({key: value})
+        edited["evaluation"]["sequences"][seq]["canor"]["iou"] = 0.123
+        edited["evaluation"]["sequences"][seq]["source_unchanged"]["iou"] = 0.456
+        (shipped / "toy.json").write_text(json.dumps(edited))
+        assert main(args) == 0
+        assert "kept" not in capsys.readouterr().out
+        after = json.loads((shipped / "toy.json").read_text())["evaluation"]
+        assert after["sequences"][seq] == was and after["protocol"] == before["evaluation"]["protocol"]
     # Other settings are another measurement: evaluated afresh.
     assert main([a if a != "32" else "24" for a in args]) == 0
     assert "kept" not in capsys.readouterr().out

@@ -34,7 +34,7 @@ from canor_core.inference import Normalization, surface_samples
 
 from .data import SampleSpec, sdf_frame_mesh
 from .geometry import nearest_parts, winding_inside
-from .metrics import BOX_PAD, CHAMFER_POINTS, IOU_POINTS, chamfer, union_box_points, volumetric_iou
+from .metrics import BOX_PAD, CHAMFER_POINTS, IOU_POINTS, chamfer, union_box, union_box_points, volumetric_iou
 from .procedural import CATEGORIES, longest_test_sequences, split_identities
 
 METHODS = ("canor", "source_unchanged", "blob_skinning", "keep_my_mesh")
@@ -229,12 +229,9 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         pose = rigger.pose_of(target.mesh, rig, seed=seed)
         posed = rigger.posed_blobs(rig, pose).to("cpu")
         skinned = trimesh.Trimesh(blob_skinning(rest_verts, rig.blobs, posed), source.mesh.faces, process=False)
-        # The IoU points of this target, the same whichever methods are measured: uniform in a box
-        # holding the target, the source, the skinned mesh (keep my mesh moves it by at most two
-        # clamped steps, less than the pad) and where the decoder puts occupancy (DESIGN.md).
         decoded = rigger.decode(rig, pose)
-        probe = union_box_points(norm.to_normalized(target.mesh.vertices), rest_verts, skinned.vertices,
-                                 decoded_points(rigger, rig, pose, decoded), n=IOU_POINTS, seed=(seed, t))
+        probe, box = target_iou_points(rigger, rig, pose, decoded, norm.to_normalized(target.mesh.vertices),
+                                       rest_verts, skinned.vertices, seed=(seed, t))
         true_inside = target.inside(norm.to_object(probe))
         if "canor" in methods:
             pred_inside = rigger.occupancy(rig, norm.to_object(probe), decoded=decoded) > 0.5
@@ -255,6 +252,11 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
                                                        true_surface))
         if "keep_my_mesh" in methods:
             kept = trimesh.Trimesh(norm.to_normalized(track(pose)), source.mesh.faces, process=False)
+            beyond = max(float((box[0] - kept.vertices).max()), float((kept.vertices - box[1]).max()))
+            if beyond > 0:  # the box would not hold it: its IoU would be estimated on part of it
+                raise ValueError(f"keep my mesh left {seq.name}'s IoU box by {beyond:.3f} at frame {t}: these "
+                                 f"tracker options {tracker_options} move the mesh farther from skinning than "
+                                 f"the box's pad ({BOX_PAD})")
             per_method["keep_my_mesh"].append(_scores(winding_inside(kept, probe),
                                                       surface_samples(kept, CHAMFER_POINTS, bake_seed),
                                                       true_inside, true_surface)
@@ -262,6 +264,16 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
     keys = {m: (rows[0] if rows else dict.fromkeys(METRICS)) for m, rows in per_method.items()}
     return {m: {k: float(np.mean([r[k] for r in rows])) if rows else float("nan") for k in keys[m]}
             | {"targets": len(rows)} for m, rows in per_method.items()}
+
+
+def target_iou_points(rigger: Rigger, rig, pose, decoded: dict, target: np.ndarray, rest: np.ndarray,
+                      skinned: np.ndarray, seed: int | Sequence[int]) -> tuple[np.ndarray, tuple]:
+    """A target's IoU points, the same whichever methods are measured: uniform in the union of
+    the boxes of the target, the source, the skinned mesh (keep my mesh moves it by two clamped
+    steps of 0.02 at most, less than the pad) and where the decoder puts occupancy, padded by
+    ``BOX_PAD`` (DESIGN.md). Vertices in normalized space. -> points (IOU_POINTS, 3), (lo, hi)"""
+    sets = (target, rest, skinned, decoded_points(rigger, rig, pose, decoded))
+    return union_box_points(*sets, n=IOU_POINTS, seed=seed), union_box(*sets)
 
 
 def decoded_points(rigger: Rigger, rig, pose, decoded: dict | None = None, res: int = 24) -> np.ndarray:
@@ -304,11 +316,6 @@ def protocol(rigger: Rigger, max_targets: int | None, resolution: int) -> dict:
             "mesh_resolution": resolution, "support": rigger.support, "blob_draws": rigger.draws,
             **({"centre_turns": rigger.turns} if rigger.turns is not None else {}),
             **({"field_draws": fields} if fields > 1 else {})}
-
-
-# The protocol's keys that every column depends on (the rest are inference settings, which only
-# the decoded re-pose depends on): a card measured under other ones is measured again whole.
-METRIC_KEYS = ("source", "targets", "iou_points", "iou_box", "chamfer_points")
 
 
 def mean_rows(rows: dict[str, dict]) -> dict[str, dict[str, float]]:

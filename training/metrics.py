@@ -30,11 +30,16 @@ def iou_points(n: int = IOU_POINTS, seed: int = 0, bound: float = IOU_BOUND) -> 
     return np.random.default_rng(seed).uniform(-bound, bound, (n, 3))
 
 
+def union_box(*sets: np.ndarray, pad: float = BOX_PAD) -> tuple[np.ndarray, np.ndarray]:
+    """The union of point sets' bounding boxes, padded by ``pad``. Shapes: sets (Ni, 3) ... -> (3,), (3,)"""
+    both = np.concatenate([s for s in sets if len(s)])
+    return both.min(0) - pad, both.max(0) + pad
+
+
 def union_box_points(*sets: np.ndarray, n: int, seed: int | Sequence[int], pad: float = BOX_PAD) -> np.ndarray:
     """Points uniform in the union of point sets' bounding boxes, padded by ``pad`` (the IoU
     points of two shapes: pass at least their vertices). Shapes: sets (Ni, 3) ... -> (n, 3)"""
-    both = np.concatenate([s for s in sets if len(s)])
-    lo, hi = both.min(0) - pad, both.max(0) + pad
+    lo, hi = union_box(*sets, pad=pad)
     return np.random.default_rng(seed).uniform(lo, hi, (n, 3))
 
 

@@ -38,7 +38,6 @@ from canor_core.inference import MODELS_DIR, Normalization
 
 from .evaluate import (
     METHOD_NAMES,
-    METRIC_KEYS,
     EvalFrame,
     EvalSequence,
     evaluate,
@@ -341,8 +340,7 @@ Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}{dr
 def published_evaluation(models_dir: Path, name: str, weights_sha256: str, sequences: list[EvalSequence],
                          max_targets: int | None, resolution: int, measured_by: dict | None = None) -> dict | None:
     """The evaluation on the published card of ``name`` if it measured these very weights on
-    this test split with these settings (and, given the protocol ``measured_by``, the same
-    metrics: ``METRIC_KEYS``), else None."""
+    this test split with these settings (and, given ``measured_by``, under that protocol), else None."""
     path = models_dir / f"{name}.json"
     if not path.exists():
         return None
@@ -351,8 +349,7 @@ def published_evaluation(models_dir: Path, name: str, weights_sha256: str, seque
             and card.get("resolution") == resolution
             and list(card["evaluation"]["sequences"]) == [s.name for s in sequences])
     if same and measured_by is not None:
-        was = card["evaluation"].get("protocol", {})
-        same = all(was.get(k) == measured_by.get(k) for k in METRIC_KEYS)
+        same = card["evaluation"].get("protocol") == measured_by
     return card["evaluation"] if same else None
 
 
@@ -375,11 +372,10 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     if result is not None:
         # The bake and blob skinning are the add-on's deformation code, which can change while
         # the weights do not: those columns are always measured again, side by side. The decoded
-        # re-pose is the weights' alone under the same inference settings (the protocol), else it
-        # is measured again too; the unchanged source is the data's alone.
+        # re-pose and the unchanged source are the weights' and the data's alone under the same
+        # protocol (its inference settings also place the IoU points: a card measured under
+        # another is measured again whole).
         again = ("blob_skinning", "keep_my_mesh")
-        if result.get("protocol") != protocol(rigger, max_targets, resolution):
-            again = ("canor", *again)
         log(f"[ship] {name}: the published evaluation measured these weights on this split; kept, "
             f"with {', '.join(METHOD_NAMES[m] for m in again)} measured again")
         fresh = evaluate(rigger, sequences, max_targets, resolution, log=log, methods=again)
