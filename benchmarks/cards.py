@@ -61,8 +61,9 @@ def main(argv: list[str] | None = None) -> int:
     header = ["card"] + [METHOD_NAMES[m] for m in METHODS] + extra + ["keep my mesh below skinning"]
     print("| " + " | ".join(header) + " |")
     print("|---" * len(header) + "|")
-    total = below = 0
+    total = below = below_iou = 0
     gap_iou = gap_cd = 0.0
+    folds: list[tuple[float, str]] = []  # (fold fraction, clip) of the bakes that fold a face
     for path in paths:
         try:
             card = json.loads(path.read_text())
@@ -74,6 +75,9 @@ def main(argv: list[str] | None = None) -> int:
         worse = keep_below_skinning(clips)
         for _, d_iou, d_cd in worse:
             gap_iou, gap_cd = max(gap_iou, d_iou), max(gap_cd, d_cd)
+        below_iou += sum(d_iou > 0 for _, d_iou, _ in worse)
+        folds += [(row["keep_my_mesh"].get("folds", 0.0), f"{card.get('name', path)} {name}")
+                  for name, row in clips.items() if row["keep_my_mesh"].get("folds", 0.0) > 0]
         total, below = total + len(clips), below + len(worse)
         mean = evaluation["mean"]
         cells = [f"{mean[m]['iou']:.3f} / {mean[m]['cd_l1']:.4f}" for m in METHODS]
@@ -87,8 +91,10 @@ def main(argv: list[str] | None = None) -> int:
             cells.append(f"{share[0]:.0%} of {share[1]} parts" if share else "—")
         label = f"`{card['name']}`" if not args.cards else f"`{path}`"
         print(f"| {label} ({len(clips)} clips) | " + " | ".join(cells) + f" | {len(worse)} |")
-    print(f"\nkeep my mesh below blob skinning on {below} of {total} clips; at most {gap_iou:.4f} IoU "
-          f"below, {gap_cd:.5f} CD-L1 above")
+    print(f"\nkeep my mesh below blob skinning on {below} of {total} clips ({below_iou} of them on IoU); at most "
+          f"{gap_iou:.4f} IoU below, {gap_cd:.5f} CD-L1 above")
+    print("keep my mesh folds faces on " + (", ".join(f"{c} ({f:.4%} of its faces)" for f, c in sorted(folds)[::-1])
+                                            if folds else "no clip"))
     return 0
 
 
