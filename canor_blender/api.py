@@ -335,9 +335,10 @@ def export_poses(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os.
                  frames: range | None = None) -> Path:
     """Write the rig's poses per frame as JSON (the CLI's --poses format)."""
     frames = frames or range(scene.frame_start, scene.frame_end + 1)
+    rig, blobs = _rig_dict(root), blobs_of(root)
     doc = {"format": POSES_FORMAT, "version": POSES_VERSION, "model": root.canor.model,
-           "model_id": _rig_dict(root)["model_id"], "n_blobs": len(blobs_of(root)),
-           "seed": _rig_dict(root).get("seed", 0), "rest": [list(b.canor.rest_location) for b in blobs_of(root)],
+           "model_id": rig["model_id"], "n_blobs": len(blobs), "seed": rig.get("seed", 0),
+           "rest": [list(b.canor.rest_location) for b in blobs],
            "frames": [{"frame": f, "pose": pose.to_dict()} for f, pose in frame_poses(scene, root, frames)]}
     with cache.atomic_path(path) as tmp:
         Path(tmp).write_text(json.dumps(doc, indent=1))

@@ -232,15 +232,16 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         decoded = rigger.decode(rig, pose)
         probe, box = target_iou_points(rigger, rig, pose, decoded, norm.to_normalized(target.mesh.vertices),
                                        rest_verts, skinned.vertices, seed=(seed, t))
-        true_inside = target.inside(norm.to_object(probe))
+        probe_obj = norm.to_object(probe)
+        true_inside = target.inside(probe_obj)
         if "canor" in methods:
-            pred_inside = rigger.occupancy(rig, norm.to_object(probe), decoded=decoded) > 0.5
+            pred_inside = rigger.occupancy(rig, probe_obj, decoded=decoded) > 0.5
             mesh = rigger.repose(rig, pose, resolution=resolution)
             pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, seed + 3)) if len(mesh.faces)
                             else np.zeros((0, 3)))
             per_method["canor"].append(_scores(pred_inside, pred_surface, true_inside, true_surface))
         if "source_unchanged" in methods:
-            per_method["source_unchanged"].append(_scores(source.inside(norm.to_object(probe)), src_surface,
+            per_method["source_unchanged"].append(_scores(source.inside(probe_obj), src_surface,
                                                           true_inside, true_surface))
         # The bake is scored on the draw of surface samples skinning is scored on (one seed: the same
         # faces and barycentric points of one mesh), so a bake that moved nothing scores what skinning
