@@ -1,8 +1,9 @@
+import numpy as np
 import pytest
 import torch
 
 from canor_core import Blobs, CanorModel
-from training.toy import fit_toy
+from training.toy import fit_toy, toy_rest
 
 
 def test_shapes_at_every_stage(model, cfg):
@@ -251,3 +252,12 @@ def test_relative_rotation_reads_the_attended_points_about_their_centroid():
     assert CanorConfig.from_dict(old).relative_rotation is False
     with pytest.raises(ValueError, match="relative_rotation"):
         PRESETS["test"].replace(relative_rotation=1)
+
+
+def test_toy_rest_is_a_new_mesh_each_call():
+    """A test that moves its toy must not move every later test's (a cached, shared mesh once
+    made a later rig of the toy read a shape moved by 0.3)."""
+    mesh = toy_rest()
+    before = mesh.vertices.copy()
+    mesh.vertices += (0.3, 0.0, 0.0)
+    assert np.array_equal(toy_rest().vertices, before)

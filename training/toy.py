@@ -21,15 +21,20 @@ from .losses import canor_loss
 TOY_POSES = tuple((phase, lift) for phase in (0.0, 1.5, 3.0, 4.5) for lift in (0.0, 0.12))
 
 
-@cache
 def toy_rest() -> trimesh.Trimesh:
+    """The toy quadruped at rest: a new mesh each call (the caller may move or edit it)."""
+    return _toy_rest().copy()
+
+
+@cache
+def _toy_rest() -> trimesh.Trimesh:
     return sdf_to_mesh(toy_quadruped_sdf, res=64)
 
 
 @cache
 def toy_normalization() -> Normalization:
     """Every pose is normalized like the rest pose (DESIGN.md: a sequence's first frame)."""
-    return Normalization.of_points(np.asarray(toy_rest().vertices))
+    return Normalization.of_points(np.asarray(_toy_rest().vertices))
 
 
 def toy_sdf_normalized(q: torch.Tensor, pose=(0.0, 0.0)) -> torch.Tensor:
