@@ -12,7 +12,7 @@ from .attention import MLP, Attention
 from .blobs import Blobs
 from .config import CanorConfig
 from .deform import carry_normals, carry_points, skinning_weights
-from .geometry import grid_points, positional_encoding
+from .geometry import grid_points, nearest_indices, positional_encoding
 from .voxelize import voxelize
 
 LOCAL_BUDGET = 2 ** 24  # floats per (chunk, k, C) tensor of the local path (and (chunk, N) distances)
@@ -51,8 +51,7 @@ class LocalDetail(nn.Module):
         points, keys, values = kv
         B, Q, C = h.shape
         N, P = points.shape[1:]
-        with torch.no_grad():
-            idx = torch.cdist(queries, points[..., :3]).topk(self.k, dim=-1, largest=False).indices  # (B, Q, k)
+        idx = nearest_indices(queries, points[..., :3], self.k)  # (B, Q, k)
         flat = (idx + torch.arange(B, device=idx.device)[:, None, None] * N).reshape(-1)  # (B·Q·k,)
         near = points.reshape(B * N, P)[flat].view(B, Q, self.k, P)
         rel = (queries[:, :, None, :] - near[..., :3]) / self.scale  # (B, Q, k, 3)

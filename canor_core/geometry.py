@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 
 def positional_encoding(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
@@ -42,6 +44,34 @@ def grid_cell_samples(res: int, half_extent: float, sub: int, dtype=torch.float3
     offsets = (torch.arange(sub, dtype=dtype) + 0.5) / sub * cell - cell / 2  # (sub,)
     o = torch.stack(torch.meshgrid(offsets, offsets, offsets, indexing="ij"), -1).reshape(-1, 3)  # (sub³, 3)
     return grid_points(res, half_extent, dtype=dtype)[:, None, :] + o[None]
+
+
+def nearest_indices(queries: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices of the k nearest points of each query (in no particular order). On the CPU a
+    k-d tree per batch entry (exact, and a few times faster than all the distances); elsewhere
+    the distances and ``topk``. Never differentiable. Shapes: (B, Q, 3), (B, N, 3) -> (B, Q, k)"""
+    if not 0 < k <= points.shape[1]:
+        raise ValueError(f"{k} nearest of {points.shape[1]} points")
+    if queries.device.type != "cpu":
+        with torch.no_grad():
+            return torch.cdist(queries, points).topk(k, dim=-1, largest=False).indices
+    workers = torch.get_num_threads()
+    out = [cKDTree(_numpy(p)).query(_numpy(q), k, workers=workers)[1] for q, p in zip(queries, points, strict=True)]
+    return torch.from_numpy(np.stack(out).reshape(*queries.shape[:2], k))
+
+
+def nearest_distance(queries: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Distance from each query to its nearest point (a k-d tree on the CPU, as
+    ``nearest_indices``). Never differentiable. Shapes: (Q, 3), (N, 3) -> (Q,)"""
+    if queries.device.type != "cpu":
+        with torch.no_grad():
+            return torch.cdist(queries, points).min(-1).values
+    distance = cKDTree(_numpy(points)).query(_numpy(queries), 1, workers=torch.get_num_threads())[0]
+    return torch.from_numpy(distance).to(queries.dtype)
+
+
+def _numpy(points: torch.Tensor) -> np.ndarray:
+    return points.detach().to(torch.float64).numpy()
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,7 @@ from .blobs import Blobs
 from .checkpoint import load_checkpoint
 from .deform import SurfaceTracker, carry_points, centre_turns, skinning_weights
 from .errors import InputError
-from .geometry import point_winding_number, quaternion_to_matrix
+from .geometry import nearest_distance, point_winding_number, quaternion_to_matrix
 from .meshing import extract_mesh
 from .model import CanorModel
 
@@ -680,14 +680,11 @@ class Rigger:
                         budget: int = 2 ** 22) -> torch.Tensor:
         """How far each point lies beyond the support (``SUPPORT``), times how far outside
         the posed blobs it is (1 where their summed kernels are 0, 0 from ``SUPPORT_KERNEL``
-        on), in chunks of at most ``budget`` distances. Shapes: (Q, 3), (N, 3) -> (Q,)"""
-        chunk = max(256, budget // max(len(carried), posed.x.shape[1] * 16, 1))
-        out = []
-        for part in points.split(chunk):
-            beyond = (torch.cdist(part, carried).min(-1).values - self.support).clamp(min=0.0)
-            kernels = self.model.blob_weight_sum(posed, part[None])[0]
-            out.append(beyond * (1.0 - kernels / SUPPORT_KERNEL).clamp(min=0.0))
-        return torch.cat(out)
+        on), the kernels in chunks of at most ``budget`` floats. Shapes: (Q, 3), (N, 3) -> (Q,)"""
+        beyond = (nearest_distance(points, carried) - self.support).clamp(min=0.0)
+        chunk = max(256, budget // max(posed.x.shape[1] * 16, 1))
+        kernels = torch.cat([self.model.blob_weight_sum(posed, part[None])[0] for part in points.split(chunk)])
+        return beyond * (1.0 - kernels / SUPPORT_KERNEL).clamp(min=0.0)
 
 
 class DrawsField:

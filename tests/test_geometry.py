@@ -1,8 +1,16 @@
 import math
 
+import pytest
 import torch
 
-from canor_core.geometry import grid_points, positional_encoding, quaternion_multiply, quaternion_to_matrix
+from canor_core.geometry import (
+    grid_points,
+    nearest_distance,
+    nearest_indices,
+    positional_encoding,
+    quaternion_multiply,
+    quaternion_to_matrix,
+)
 
 
 def test_grid_points_are_cell_centers_in_ij_order():
@@ -36,3 +44,17 @@ def test_quaternion_matrix_is_a_rotation_and_composes():
     assert torch.allclose(quaternion_to_matrix(qz) @ torch.tensor([1.0, 0, 0]), torch.tensor([0.0, 1, 0]), atol=1e-6)
     a, b = q[:5], q[5:]
     assert torch.allclose(quaternion_to_matrix(quaternion_multiply(a, b)), R[:5] @ R[5:], atol=1e-5)
+
+
+def test_nearest_points_are_those_of_all_the_distances():
+    """The k-d tree the CPU takes finds the neighbours and distances that the full distance
+    matrix gives (per batch entry, nearest first)."""
+    g = torch.Generator().manual_seed(0)
+    points, queries = torch.rand(2, 300, 3, generator=g), torch.rand(2, 1000, 3, generator=g) * 1.4 - 0.2
+    all_distances = torch.cdist(queries.double(), points.double())
+    assert torch.equal(nearest_indices(queries, points, 8), all_distances.topk(8, dim=-1, largest=False).indices)
+    assert nearest_indices(queries, points, 1).shape == (2, 1000, 1)
+    near = nearest_distance(queries[0], points[0])
+    assert near.dtype == torch.float32 and torch.allclose(near.double(), all_distances[0].min(-1).values, atol=1e-7)
+    with pytest.raises(ValueError, match="nearest"):
+        nearest_indices(queries, points, 301)
