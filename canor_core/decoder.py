@@ -53,15 +53,15 @@ class LocalDetail(nn.Module):
         N, P = points.shape[1:]
         idx = nearest_indices(queries, points[..., :3], self.k)  # (B, Q, k)
         flat = (idx + torch.arange(B, device=idx.device)[:, None, None] * N).reshape(-1)  # (B·Q·k,)
-        near = points.reshape(B * N, P)[flat].view(B, Q, self.k, P)
+        near = points.reshape(B * N, P).index_select(0, flat).view(B, Q, self.k, P)  # faster than [flat] on CPUs
         rel = (queries[:, :, None, :] - near[..., :3]) / self.scale  # (B, Q, k, 3)
         parts = [rel, rel.norm(dim=-1, keepdim=True)]
         if self.normals:
             normal = near[..., 3:6]
             parts += [normal, (rel * normal).sum(-1, keepdim=True)]  # signed distance to the tangent plane
         pos = self.offset(torch.cat(parts, dim=-1))  # (B, Q, k, C)
-        k = keys.reshape(B * N, C)[flat].view(B, Q, self.k, C) + pos
-        v = values.reshape(B * N, C)[flat].view(B, Q, self.k, C) + pos
+        k = keys.reshape(B * N, C).index_select(0, flat).view(B, Q, self.k, C) + pos
+        v = values.reshape(B * N, C).index_select(0, flat).view(B, Q, self.k, C) + pos
         q = self.to_q(self.norm_q(h))  # (B, Q, C)
         att = torch.einsum("bqc,bqkc->bqk", q, k).div(math.sqrt(C)).softmax(-1)  # (B, Q, k)
         return self.out(torch.einsum("bqk,bqkc->bqc", att, v))  # (B, Q, C)
