@@ -15,7 +15,7 @@ from .deform import carry_normals, carry_points, skinning_weights
 from .geometry import grid_points, nearest_indices, positional_encoding
 from .voxelize import voxelize
 
-LOCAL_BUDGET = 2 ** 24  # floats per (chunk, k, C) tensor of the local path (and (chunk, N) distances)
+LOCAL_BUDGET = 2 ** 24  # floats per (chunk, k, C) tensor of the local path (and, off the CPU, (chunk, N) distances)
 
 # Carried source points (B, N, P): xyz, then their unit normals when cfg.point_normals; their features (B, N, C).
 LocalContext = tuple[torch.Tensor, torch.Tensor]

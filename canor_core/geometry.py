@@ -46,28 +46,35 @@ def grid_cell_samples(res: int, half_extent: float, sub: int, dtype=torch.float3
     return grid_points(res, half_extent, dtype=dtype)[:, None, :] + o[None]
 
 
+NEAREST_BUDGET = 2 ** 22  # floats in one chunk of query-to-point distances (off the CPU)
+
+
 def nearest_indices(queries: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
-    """Indices of the k nearest points of each query (in no particular order). On the CPU a
-    k-d tree per batch entry (exact, and a few times faster than all the distances); elsewhere
-    the distances and ``topk``. Never differentiable. Shapes: (B, Q, 3), (B, N, 3) -> (B, Q, k)"""
-    if not 0 < k <= points.shape[1]:
-        raise ValueError(f"{k} nearest of {points.shape[1]} points")
-    if queries.device.type != "cpu":
+    """Indices of the k nearest points of each query, nearest first (not differentiable). On
+    the CPU a k-d tree per batch entry (exact, and several times faster than every distance);
+    on other devices, or with non-finite coordinates, the distances, in chunks, and ``topk``.
+    Both have the same batch size. Shapes: (B, Q, 3), (B, N, 3) -> (B, Q, k) int64"""
+    B, Q, N = queries.shape[0], queries.shape[1], points.shape[1]
+    if not 0 < k <= N:
+        raise ValueError(f"{k} nearest of {N} points")
+    if points.shape[0] != B:
+        raise ValueError(f"queries and points have different batch sizes ({B}, {points.shape[0]})")
+    if not B or not Q:
+        return torch.zeros(B, Q, k, dtype=torch.int64, device=queries.device)
+    if queries.device.type != "cpu" or not (torch.isfinite(queries).all() and torch.isfinite(points).all()):
         with torch.no_grad():
-            return torch.cdist(queries, points).topk(k, dim=-1, largest=False).indices
+            return torch.cat([torch.cdist(part, points).topk(k, dim=-1, largest=False).indices
+                              for part in queries.split(max(1, NEAREST_BUDGET // (B * N)), dim=1)], dim=1)
     workers = torch.get_num_threads()
     out = [cKDTree(_numpy(p)).query(_numpy(q), k, workers=workers)[1] for q, p in zip(queries, points, strict=True)]
-    return torch.from_numpy(np.stack(out).reshape(*queries.shape[:2], k))
+    return torch.from_numpy(np.stack(out).reshape(B, Q, k))
 
 
 def nearest_distance(queries: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Distance from each query to its nearest point (a k-d tree on the CPU, as
-    ``nearest_indices``). Never differentiable. Shapes: (Q, 3), (N, 3) -> (Q,)"""
-    if queries.device.type != "cpu":
-        with torch.no_grad():
-            return torch.cdist(queries, points).min(-1).values
-    distance = cKDTree(_numpy(points)).query(_numpy(queries), 1, workers=torch.get_num_threads())[0]
-    return torch.from_numpy(distance).to(queries.dtype)
+    """Distance from each query to its nearest point (found by ``nearest_indices``), with the
+    gradient of the minimum of all distances. Shapes: (Q, 3), (N, 3) -> (Q,)"""
+    index = nearest_indices(queries[None], points[None], 1)[0, :, 0]
+    return (queries - points.index_select(0, index)).norm(dim=-1)
 
 
 def _numpy(points: torch.Tensor) -> np.ndarray:

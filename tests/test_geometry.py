@@ -54,7 +54,20 @@ def test_nearest_points_are_those_of_all_the_distances():
     all_distances = torch.cdist(queries.double(), points.double())
     assert torch.equal(nearest_indices(queries, points, 8), all_distances.topk(8, dim=-1, largest=False).indices)
     assert nearest_indices(queries, points, 1).shape == (2, 1000, 1)
-    near = nearest_distance(queries[0], points[0])
-    assert near.dtype == torch.float32 and torch.allclose(near.double(), all_distances[0].min(-1).values, atol=1e-7)
+    # the distance is differentiable, as the minimum of every distance is
+    q, p = queries[0].clone().requires_grad_(), points[0].clone().requires_grad_()
+    near = nearest_distance(q, p)
+    reference = torch.cdist(q.double(), p.double()).min(-1).values
+    assert near.dtype == torch.float32 and torch.allclose(near.double(), reference, atol=1e-7)
+    grads = torch.autograd.grad(near.sum(), (q, p))
+    assert all(torch.allclose(a, b, atol=1e-6)
+               for a, b in zip(grads, torch.autograd.grad(reference.sum(), (q, p)), strict=True))
+    # other devices' path (and non-finite coordinates): the same neighbours
+    with_nan = queries.clone()
+    with_nan[0, 0] = float("nan")
+    assert torch.equal(nearest_indices(with_nan, points, 8)[:, 1:], nearest_indices(queries, points, 8)[:, 1:])
+    assert nearest_indices(queries[:, :0], points, 8).shape == (2, 0, 8)
     with pytest.raises(ValueError, match="nearest"):
         nearest_indices(queries, points, 301)
+    with pytest.raises(ValueError, match="batch"):
+        nearest_indices(queries, points[:1], 8)
