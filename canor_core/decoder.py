@@ -15,7 +15,10 @@ from .deform import carry_normals, carry_points, skinning_weights
 from .geometry import grid_points, nearest_indices, positional_encoding
 from .voxelize import voxelize
 
-LOCAL_BUDGET = 2 ** 24  # floats per (chunk, k, C) tensor of the local path (and, off the CPU, (chunk, N) distances)
+# Floats per (chunk, k, C) tensor of the local path. A chunk also holds at most this / N queries: the bound the
+# (chunk, N) distances needed before nearest_indices, kept for the chunk's other tensors (without it the
+# characters field at 100,000 points peaked at 1,022 MB of RSS instead of 854).
+LOCAL_BUDGET = 2 ** 24
 
 # Carried source points (B, N, P): xyz, then their unit normals when cfg.point_normals; their features (B, N, C).
 LocalContext = tuple[torch.Tensor, torch.Tensor]
