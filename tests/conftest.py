@@ -23,8 +23,10 @@ def model(cfg):
     return CanorModel(cfg).eval()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def toy_mesh():
+    """The toy quadruped at rest, a new mesh for each test (a test may move or edit it; the
+    shape itself is computed once, ``training.toy``)."""
     return toy_rest()
 
 

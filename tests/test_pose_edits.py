@@ -9,11 +9,13 @@ from hypothesis import strategies as st
 
 from canor_core import CanorError, InputError, Rigger, save_checkpoint
 from canor_core.inference import MAX_REACH, MAX_SCALE, MIN_SCALE, Pose
+from training.toy import toy_rest
 
 
 @pytest.fixture(scope="module")
-def setup(fitted, toy_mesh, tmp_path_factory):
+def setup(fitted, tmp_path_factory):
     model, _ = fitted
+    toy_mesh = toy_rest()
     rigger = Rigger.load(save_checkpoint(tmp_path_factory.mktemp("ckpt") / "toy.safetensors", model, {}))
     rig = rigger.rig(toy_mesh, seed=0)
     track = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces)
