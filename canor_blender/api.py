@@ -41,9 +41,12 @@ class RigError(Exception):
 
 
 def mesh_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
-    """The object's own mesh (no modifiers), object space. -> vertices (V, 3), triangles (F, 3)"""
+    """The object's own mesh (no modifiers, no shape keys: its basis), object space; in Edit
+    Mode, as edited so far. -> vertices (V, 3), triangles (F, 3)"""
     if obj is None or obj.type != "MESH":
         raise RigError("select a mesh object to rig")
+    if obj.mode == "EDIT":  # the edit mesh is written to the mesh data only on leaving Edit Mode
+        obj.update_from_editmode()
     if len(obj.data.vertices) == 0 or len(obj.data.polygons) == 0:
         raise RigError(f"mesh '{obj.name}' has no faces to rig")
     return mesh_data(obj.data)
@@ -268,11 +271,22 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
         b.rest_scale = radii[k] / size
     reset_pose(root)
 
+    # A copy of a rigged mesh (Shift D) carries its original's constraint: it would follow both rigs.
+    for con in _follow_constraints(obj):
+        obj.constraints.remove(con)
     follow = obj.constraints.new("CHILD_OF")
     follow.name = FOLLOW_CONSTRAINT
     follow.target = root
     follow.inverse_matrix = root.matrix_world.inverted_safe()
     return root
+
+
+def _follow_constraints(obj: bpy.types.Object, root: bpy.types.Object | None = None) -> list:
+    """The object's Child Of constraints that a rig made (its name, or Blender's copy of it:
+    "CANOR follow rig.001"); with ``root``, only those following that rig or no rig at all."""
+    ours = [c for c in obj.constraints if c.type == "CHILD_OF"
+            and (c.name == FOLLOW_CONSTRAINT or c.name.startswith(FOLLOW_CONSTRAINT + "."))]
+    return ours if root is None else [c for c in ours if c.target in (root, None)]
 
 
 def reset_pose(root: bpy.types.Object) -> None:
@@ -306,7 +320,7 @@ def remove_rig(root: bpy.types.Object) -> None:
     if source is not None:
         for mod in [m for m in source.modifiers if m.name == CACHE_MODIFIER]:
             source.modifiers.remove(mod)
-        for con in [c for c in source.constraints if c.name == FOLLOW_CONSTRAINT]:
+        for con in _follow_constraints(source, root):
             source.constraints.remove(con)
     for child in list(root.children):
         data = child.data
@@ -407,8 +421,9 @@ def check_poses_fit(path: str | os.PathLike, doc: dict, root: bpy.types.Object) 
         moved = float(np.abs(here - rest).max()) / max(extent, 1e-12)
         if not moved <= POSES_REST_TOLERANCE:
             raise RigError(f"{path} was exported from a rig of another mesh (or of this one in another object "
-                           f"space, e.g. imported with an axis conversion): its rest blob centres differ from "
-                           f"those of rig '{root.name}' by up to {moved:.0%} of the mesh's size")
+                           f"space, e.g. written with an axis conversion: Blender's OBJ exporter turns the mesh "
+                           f"Y-up unless Up: Z, Forward: Y; .glb and .blend keep it): its rest blob centres "
+                           f"differ from those of rig '{root.name}' by up to {moved:.0%} of the mesh's size")
 
 
 # ---------------------------------------------------------------- baking
@@ -500,7 +515,10 @@ def _attach_mesh_cache(obj: bpy.types.Object, path: Path, frame_start: int) -> N
     mod.play_mode = "SCENE"
     mod.time_mode = "FRAME"
     mod.frame_start = frame_start  # the PC2's first frame plays at this scene frame
-    mod.deform_mode = "OVERWRITE"
+    # Integrate: what the modifier receives (the mesh with its shape keys) is carried along
+    # with the cache, so facial and corrective shape keys keep playing on the baked motion;
+    # with no shape key it is the cache to float precision.
+    mod.deform_mode = "INTEGRATE"
     index = obj.modifiers.find(CACHE_MODIFIER)
     if index > 0:
         obj.modifiers.move(index, 0)  # first: the user's modifiers apply to the re-posed mesh

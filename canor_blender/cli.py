@@ -1,11 +1,14 @@
 """Batch re-posing: ``blender -b -c canor_repose ...``, or ``main([...])`` of this module
 (``bl_ext.<repo>.canor.cli`` once the extension is installed, ``canor_blender.cli`` in a checkout).
 
-Takes a mesh file (glTF / FBX through Blender's importers, anything else trimesh reads) or a
-.blend, a model, and a poses file (the JSON the add-on's "Export poses" writes); rigs the
-mesh, keyframes the blob empties from the poses, bakes, and writes a .blend with the
-animation and its cache, and optionally one mesh file per frame. Exit code 0 on success; 1
-with a one-line reason on bad input.
+Takes a mesh file (glTF / FBX through Blender's importers, anything else trimesh reads: its
+vertices as written, which is also the object space Blender's own OBJ, PLY and STL importers give
+the mesh; they put their axis conversion into the object's transform) or a .blend, a model,
+and a poses file (the JSON the add-on's "Export poses" writes); rigs the mesh, keyframes the
+blob empties from the poses, bakes, and writes a .blend with the animation and its cache, and
+optionally one mesh file per frame. Exit code 0 on success; 1 with a one-line reason on bad
+input, and then nothing is written: no .blend, cache or frame file is left behind, and one
+that was there (``--overwrite``) is put back.
 
 Note: it replaces the open Blender file (it opens the input or starts from an empty scene).
 """
@@ -13,7 +16,10 @@ Note: it replaces the open Blender file (it opens the input or starts from an em
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import bpy
@@ -38,7 +44,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--meshes", choices=("none", "obj", "ply", "glb"), default="none",
                    help="also write one mesh file per frame in this format")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output .blend")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output .blend (and frame files of the same names)")
     return p
 
 
@@ -108,21 +115,28 @@ def _drop_armature(obj: bpy.types.Object) -> None:
     print(f"[canor] {obj.name}: dropped its {' and '.join(found)}; re-posing its rest shape")
 
 
-def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str) -> None:
-    """The object's evaluated mesh (modifiers and caches applied) at each frame, one file each:
-    ``<object>_<frame>.<fmt>``."""
+def frame_mesh_paths(name: str, frames: list[int], folder: Path, fmt: str) -> list[Path]:
+    """Where ``write_frame_meshes`` writes each frame of an object: ``<object>_<frame>.<fmt>``."""
+    return [folder / f"{name.replace(' ', '_')}_{f:04d}.{fmt}" for f in frames]
+
+
+def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str) -> list[Path]:
+    """The object's evaluated mesh (modifiers and caches applied) at each frame, one file each
+    (``frame_mesh_paths``). -> the files written"""
     import trimesh
 
     folder.mkdir(parents=True, exist_ok=True)
-    for f in frames:
+    written = []
+    for f, path in zip(frames, frame_mesh_paths(obj.name, frames, folder, fmt), strict=True):
         scene.frame_set(f)
         ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
         try:
             verts, tris = api.mesh_data(ev.to_mesh())
         finally:
             ev.to_mesh_clear()
-        out = trimesh.Trimesh(verts, tris, process=False)
-        out.export(str(folder / f"{obj.name.replace(' ', '_')}_{f:04d}.{fmt}"))
+        trimesh.Trimesh(verts, tris, process=False).export(str(path))
+        written.append(path)
+    return written
 
 
 def repose(argv: list[str]) -> Path:
@@ -139,20 +153,50 @@ def repose(argv: list[str]) -> Path:
     root = api.rig_object(obj, args.model, seed=args.seed)
     poses = api.read_poses(args.poses, root)  # ... and one made for another model or mesh here
     frames = sorted(f for f, _ in poses)
+    mode = "KEEP" if args.mode == "keep" else "REMESH"
+    if args.meshes != "none" and not args.overwrite:
+        # The remesh object is named after the mesh (``api._attach_remesh``), so its files can be
+        # named before the bake: a user's file is never replaced without --overwrite.
+        shown_name = obj.name if mode == "KEEP" else f"{obj.name} CANOR remesh"
+        taken = [p for p in frame_mesh_paths(shown_name, frames, out / "frames", args.meshes) if p.exists()]
+        if taken:
+            raise api.RigError(f"{taken[0]} exists ({len(taken)} of the frame files); pass --overwrite to replace them")
     for frame, pose in poses:
         api.set_pose(root, pose, frame)
     scene.frame_start, scene.frame_end = frames[0], frames[-1]
-    out.mkdir(parents=True, exist_ok=True)
-    bpy.context.preferences.filepaths.save_version = 0  # this process only: no .blend1 next to the output
-    bpy.ops.wm.save_as_mainfile(filepath=str(blend))  # caches go next to it, referenced relatively
-    mode = "KEEP" if args.mode == "keep" else "REMESH"
-    cache = api.bake(scene, root, frames[0], frames[-1], mode, args.resolution)
-    bpy.ops.wm.save_mainfile()
-    if args.meshes != "none":
-        shown = obj if mode == "KEEP" else next(c for c in root.children if c.canor.role == "REMESH")
-        write_frame_meshes(scene, shown, frames, out / "frames", args.meshes)
+    with _nothing_left_on_failure(blend) as made:
+        out.mkdir(parents=True, exist_ok=True)
+        bpy.context.preferences.filepaths.save_version = 0  # this process only: no .blend1 next to the output
+        bpy.ops.wm.save_as_mainfile(filepath=str(blend))  # caches go next to it, referenced relatively
+        cache = api.bake(scene, root, frames[0], frames[-1], mode, args.resolution)
+        made.append(cache)
+        bpy.ops.wm.save_mainfile()
+        if args.meshes != "none":
+            shown = obj if mode == "KEEP" else next(c for c in root.children if c.canor.role == "REMESH")
+            made.extend(write_frame_meshes(scene, shown, frames, out / "frames", args.meshes))
     print(f"[canor] wrote {blend} and {cache}")
     return blend
+
+
+@contextlib.contextmanager
+def _nothing_left_on_failure(blend: Path) -> Iterator[list[Path]]:
+    """Run the writing part of a job: if it fails, the files it made (the .blend, and what the
+    caller appends: the cache, frame files) are deleted and a .blend it replaced is put back."""
+    backup = blend.with_name(f".{blend.name}.canor-previous")
+    had = blend.exists()
+    if had:
+        os.replace(blend, backup)
+    made: list[Path] = []
+    try:
+        yield made
+    except BaseException:
+        for path in [blend, *made]:
+            Path(path).unlink(missing_ok=True)
+        if had:
+            os.replace(backup, blend)
+        raise
+    if had:
+        backup.unlink(missing_ok=True)
 
 
 def main(argv: list[str]) -> int:
@@ -164,4 +208,10 @@ def main(argv: list[str]) -> int:
     except (api.RigError, CanorError) as exc:
         print(f"canor_repose: error: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:  # an output that cannot be written (a full disk, a folder that is a file)
+        print(f"canor_repose: error: cannot write {exc.filename or 'the output'}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return 1
+    except SystemExit as exc:  # --help (argparse prints it, then exits)
+        return exc.code if isinstance(exc.code, int) else 0
     return 0

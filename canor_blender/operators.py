@@ -49,11 +49,15 @@ class CANOR_OT_rig(bpy.types.Operator):
             settings = context.scene.canor
             model = self.model or (settings.checkpoint if settings.model == "FILE" else settings.model)
             if not model:
-                raise api.RigError("choose a model: no bundled model is installed, pick a checkpoint file")
+                raise api.RigError("choose a checkpoint file (Model: Checkpoint file...), or pick a bundled model"
+                                   if settings.model == "FILE" and not self.model else
+                                   "choose a model: no bundled model is installed, pick a checkpoint file")
             root = api.rig_object(context.active_object, model, seed=self.seed)
         except Exception as exc:  # noqa: BLE001 - reported to the user, nothing was created
             return _fail(self, exc)
-        self.report({"INFO"}, f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs")
+        picked = f" (Auto picked '{root.canor.model}': best rest fit)" if "canor_model_scores" in root else ""
+        self.report({"INFO"}, f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs"
+                              f"{picked}")
         return {"FINISHED"}
 
 

@@ -137,6 +137,75 @@ def test_bake_keep_my_mesh_writes_a_pc2_that_plays(scene, checkpoint, tmp_path):
     assert np.array_equal(vertices(obj), rest)  # the mesh data itself is untouched
 
 
+def test_shape_keys_keep_playing_on_the_baked_motion(scene, checkpoint, tmp_path):
+    """A face's expressions live in shape keys: the bake carries them along (Mesh Cache in
+    Integrate mode), and where no key acts the mesh is the cache."""
+    sc, obj = scene
+    rest = vertices(obj).copy()
+    obj.shape_key_add(name="Basis")
+    key = obj.shape_key_add(name="Lift", from_mix=False)
+    lifted = rest[:, 0] > np.quantile(rest[:, 0], 0.9)  # one end of the toy
+    for i in np.flatnonzero(lifted):
+        key.data[int(i)].co.z += 0.05
+    for frame, value in ((1, 0.0), (3, 1.0)):
+        key.value = value
+        key.keyframe_insert("value", frame=frame)
+    root = api.rig_object(obj, checkpoint)
+    _, rig = api.load_rig(root)
+    assert np.allclose(rig.normalization.to_object(rig.normalization.to_normalized(rest)), rest, atol=1e-5)
+    move_blob(root, 3, (0.0, 0.0, 0.15))
+    frames, _, _ = cache.read_pc2(api.bake(sc, root))
+    assert obj.modifiers[0].deform_mode == "INTEGRATE"
+    sc.frame_set(1)  # the key at 0: the cache itself
+    assert np.allclose(vertices(obj, evaluated=True), frames[0], atol=1e-5)
+    sc.frame_set(3)  # the key at 1: the cache, and the key's lift where it acts
+    offset = vertices(obj, evaluated=True) - frames[2]
+    assert np.allclose(offset[~lifted], 0.0, atol=1e-5)
+    lift = np.linalg.norm(offset[lifted], axis=1)  # carried in each face's frame: bent at the key's rim
+    assert abs(np.median(lift) - 0.05) < 0.01 and lift.min() > 0.02
+
+
+def test_rig_in_edit_mode_reads_the_mesh_as_edited(scene, checkpoint):
+    import bmesh
+
+    sc, obj = scene
+    centre = vertices(obj).mean(0)
+    bpy.ops.object.mode_set(mode="EDIT")
+    bm = bmesh.from_edit_mesh(obj.data)
+    for v in bm.verts:
+        v.co.z += 1.0
+    bmesh.update_edit_mesh(obj.data)
+    root = api.rig_object(obj, checkpoint)  # the edits not yet written to the mesh data
+    bpy.ops.object.mode_set(mode="OBJECT")
+    _, rig = api.load_rig(root)
+    assert np.allclose(vertices(obj).mean(0), centre + [0.0, 0.0, 1.0], atol=1e-5)
+    blobs = rig.rest_pose().location
+    assert abs(blobs[:, 2].mean() - vertices(obj)[:, 2].mean()) < 0.5 * np.ptp(vertices(obj), 0).max()
+
+
+def test_a_copy_of_a_rigged_mesh_follows_its_own_rig_only(scene, checkpoint):
+    """Shift D copies the rig's Child Of constraint: rigging the copy replaces it, so the copy
+    follows its own rig and not the original's, and removing its rig leaves no constraint."""
+    sc, obj = scene
+    first = api.rig_object(obj, checkpoint)
+    copy = obj.copy()
+    copy.data = obj.data.copy()
+    sc.collection.objects.link(copy)
+    assert [c.target for c in copy.constraints] == [first]  # what Blender's duplicate does
+    second = api.rig_object(copy, checkpoint)
+    assert [(c.name, c.target) for c in copy.constraints] == [(api.FOLLOW_CONSTRAINT, second)]
+    bpy.context.view_layer.update()
+    before = np.asarray(copy.matrix_world).copy()
+    first.location.x += 1.0
+    bpy.context.view_layer.update()
+    assert np.allclose(np.asarray(copy.matrix_world), before)  # the original's rig moves the original only
+    second.location.x += 1.0
+    bpy.context.view_layer.update()
+    assert np.isclose(copy.matrix_world.translation.x, before[0, 3] + 1.0)
+    api.remove_rig(second)
+    assert len(copy.constraints) == 0 and [c.target for c in obj.constraints] == [first]
+
+
 def test_save_reload_and_bake_again_gives_the_same_cache(scene, checkpoint, tmp_path):
     sc, obj = scene
     root = api.rig_object(obj, checkpoint)

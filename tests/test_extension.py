@@ -80,6 +80,9 @@ for o in list(bpy.data.objects):
     bpy.data.objects.remove(o)
 obj = api.new_mesh_object(bpy.context.scene.collection, "toy", mesh.vertices, mesh.faces)
 bpy.ops.wm.save_as_mainfile(filepath=str(work / "toy_scene.blend"))
+# An OBJ as Blender exports it by default (world space, turned Y-up): not the object space of the
+# rig the poses were made on, and the refusal says how to export it.
+bpy.ops.wm.obj_export(filepath=str(work / "toy_y_up.obj"), export_materials=False)
 root = api.rig_object(obj, checkpoint)
 blob = next(c for c in root.children if c.canor.role == "BLOB")
 scene = bpy.context.scene
@@ -128,6 +131,17 @@ run("missing", work / "nothing.obj")
 run("not_a_mesh", work / "not_a_mesh.obj")
 run("wrong_blobs", work / "toy.obj", poses_file=work / "wrong.json")
 run("corrupt_model", work / "toy.obj", model=work / "corrupt.safetensors")
+(work / "out_frames_taken" / "frames").mkdir(parents=True)
+(work / "out_frames_taken" / "frames" / "toy_0003.obj").write_text("mine\n")
+run("frames_taken", work / "toy.obj", extra=("--meshes", "obj"))
+run("obj_y_up", work / "toy_y_up.obj")
+out["frames_taken"]["kept"] = (work / "out_frames_taken" / "frames" / "toy_0003.obj").read_text()
+(work / "out_frames_blocked").mkdir()
+(work / "out_frames_blocked" / "frames").write_text("a file where the frames folder goes\n")
+run("frames_blocked", work / "toy.obj", extra=("--meshes", "obj"))
+err = io.StringIO()
+with contextlib.redirect_stdout(io.StringIO()):
+    out["help"] = cli.main(["--help"])
 print("RESULT " + json.dumps(out))
 """
 
@@ -155,8 +169,17 @@ def test_installed_cli_reposes_every_input_kind_and_refuses_bad_input(tmp_path, 
         assert f"{stem}_canor.blend" in out[kind]["written"] and any(n.endswith(".pc2") for n in out[kind]["written"])
     for kind, message in (("missing", "mesh file not found"), ("not_a_mesh", "no triangle mesh"),
                           ("wrong_blobs", "blobs"), ("corrupt_model", "corrupt.safetensors"),
-                          ("glb_with_obj_poses", "exported from a rig of another mesh")):
+                          ("glb_with_obj_poses", "exported from a rig of another mesh"),
+                          ("obj_y_up", "Up: Z")):
         assert out[kind]["rc"] == 1, (kind, out[kind])
         assert len(out[kind]["err"]) == 1 and out[kind]["err"][0].startswith("canor_repose: error:"), out[kind]
         assert message in out[kind]["err"][0], out[kind]
         assert out[kind]["written"] == [], out[kind]  # nothing written on bad input
+    # A user's frame file is not replaced without --overwrite; a job that fails while writing
+    # (here the frames folder is a file) leaves nothing behind, not even its .blend and cache.
+    for kind, message, left in (("frames_taken", "pass --overwrite", ["frames"]),
+                                ("frames_blocked", "cannot write", ["frames"])):
+        assert out[kind]["rc"] == 1 and len(out[kind]["err"]) == 1, (kind, out[kind])
+        assert message in out[kind]["err"][0] and out[kind]["written"] == left, (kind, out[kind])
+    assert out["frames_taken"]["kept"] == "mine\n"
+    assert out["help"] == 0
