@@ -91,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     if not sequences:
         parser.error("no test clip to measure (see --clips)")
     print(f"{args.model}: change of the distance to the true surface, keep my mesh - skinning, 1e-4 units; "
-          "per quantity, its fifths of the corrected vertices (low to high)")
+          + ("per clip, its mean | per blob" if args.by_blob
+             else "per quantity, its fifths of the corrected vertices (low to high)"))
     per_blob = []
     for seq in sequences:
         r = clip_rows(rigger, seq, max_targets)
