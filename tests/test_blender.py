@@ -280,6 +280,9 @@ def test_bad_selections_report_and_change_nothing(scene, checkpoint, tmp_path):
         bpy.ops.canor.rig(model=str(tmp_path / "nope.safetensors"))
     with pytest.raises(RuntimeError, match="no bundled model named"):
         bpy.ops.canor.rig(model="unicorn")
+    sc.canor.model, sc.canor.checkpoint = "FILE", ""  # "Checkpoint file..." with none chosen
+    with pytest.raises(RuntimeError, match="choose a checkpoint file"):
+        bpy.ops.canor.rig()
     assert names() == sorted([*before, "empty mesh"]) and len(obj.constraints) == 0
     root = api.rig_object(obj, checkpoint)
     with pytest.raises(RuntimeError, match="already has a CANOR rig"):
