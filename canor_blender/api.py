@@ -271,9 +271,12 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
         b.rest_scale = radii[k] / size
     reset_pose(root)
 
-    # A copy of a rigged mesh (Shift D) carries its original's constraint: it would follow both rigs.
+    # A copy of a rigged mesh (Shift D) carries its original's constraint and cache: it would
+    # follow both rigs, and play the original's bake until its own.
     for con in _follow_constraints(obj):
         obj.constraints.remove(con)
+    for mod in [m for m in obj.modifiers if m.type == "MESH_CACHE" and m.name == CACHE_MODIFIER]:
+        obj.modifiers.remove(mod)
     follow = obj.constraints.new("CHILD_OF")
     follow.name = FOLLOW_CONSTRAINT
     follow.target = root
@@ -421,8 +424,9 @@ def check_poses_fit(path: str | os.PathLike, doc: dict, root: bpy.types.Object) 
         moved = float(np.abs(here - rest).max()) / max(extent, 1e-12)
         if not moved <= POSES_REST_TOLERANCE:
             raise RigError(f"{path} was exported from a rig of another mesh (or of this one in another object "
-                           f"space, e.g. written with an axis conversion: Blender's OBJ exporter turns the mesh "
-                           f"Y-up unless Up: Z, Forward: Y; .glb and .blend keep it): its rest blob centres "
+                           f"space, e.g. written with an axis conversion: Blender's OBJ exporter writes world space, "
+                           f"turned Y-up unless Up: Z, Forward: Y, so apply the object's transform first; "
+                           f".glb and .blend keep it): its rest blob centres "
                            f"differ from those of rig '{root.name}' by up to {moved:.0%} of the mesh's size")
 
 
@@ -437,7 +441,7 @@ def cache_folder(root: bpy.types.Object) -> Path:
     return Path(bpy.path.abspath("//"))
 
 
-def _cache_file(root: bpy.types.Object, mode: str) -> Path:
+def cache_file(root: bpy.types.Object, mode: str) -> Path:
     """The rig's cache for a bake mode: PC2 (KEEP) or Alembic (REMESH)."""
     stem = Path(bpy.data.filepath).stem if bpy.data.filepath else "untitled"
     kind = "pc2" if mode == "KEEP" else "abc"
@@ -467,7 +471,7 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
         raise RigError(f"unknown bake mode {mode!r} (KEEP or REMESH)")
     blobs = blobs_of(root)
     rigger, rig = load_rig(root)
-    path = _cache_file(root, mode)
+    path = cache_file(root, mode)
     source = root.canor.source
     frames = range(frame_start, frame_end + 1)
     results = []
@@ -505,7 +509,52 @@ def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None
     progress = progress or cache.Progress(f"baking '{root.name}' ({mode.lower()})", frame_end - frame_start + 1)
     for done in bake_steps(scene, root, frame_start, frame_end, mode, resolution):
         progress(done)
-    return _cache_file(root, mode)
+    return cache_file(root, mode)
+
+
+def cache_deform_mode(obj: bpy.types.Object) -> str:
+    """How the Mesh Cache plays the bake: "INTEGRATE" where the mesh has shape keys, so that
+    facial and corrective shapes keep playing on the baked motion (Blender carries what the
+    modifier receives along in each face corner's frame), else "OVERWRITE" (the cache exactly,
+    and about 14 × faster to play). Integrate turns a vertex into NaN at a corner whose two
+    neighbours lie in line with it (a vertex in the middle of an edge, a zero-area face): there
+    a mesh with shape keys is played with Overwrite too, and the keys do not play."""
+    keys = obj.data.shape_keys
+    if keys is None or len(keys.key_blocks) < 2:
+        return "OVERWRITE"
+    degenerate = degenerate_corners(obj.data)
+    if degenerate:
+        print(f"[canor] '{obj.name}': its shape keys will not play on the bake: "
+              f"{degenerate} face corners lie in line with their neighbours "
+              "(mid-edge vertices or zero-area faces), where Blender's Integrate mode fails")
+        return "OVERWRITE"
+    return "INTEGRATE"
+
+
+def degenerate_corners(me: bpy.types.Mesh, tolerance: float = 1e-10) -> int:
+    """Face corners whose previous and next corners lie in line with it (the sine of the corner's
+    angle squared at most ``tolerance``, or an edge of zero length), where a Mesh Cache in
+    Integrate mode gives NaN."""
+    n_loops = len(me.loops)
+    if n_loops == 0:
+        return 0
+    co = np.empty(len(me.vertices) * 3, np.float64)
+    me.vertices.foreach_get("co", co)
+    co = co.reshape(-1, 3)
+    verts = np.empty(n_loops, np.int64)
+    me.loops.foreach_get("vertex_index", verts)
+    start = np.empty(len(me.polygons), np.int64)
+    total = np.empty(len(me.polygons), np.int64)
+    me.polygons.foreach_get("loop_start", start)
+    me.polygons.foreach_get("loop_total", total)
+    face = np.repeat(np.arange(len(start)), total)  # loop -> its face
+    offset = np.arange(n_loops) - start[face]
+    prev = start[face] + (offset - 1) % total[face]
+    nxt = start[face] + (offset + 1) % total[face]
+    p, a, b = co[verts], co[verts[prev]], co[verts[nxt]]
+    area2 = (np.cross(a - p, b - p) ** 2).sum(1)
+    scale = np.maximum(((a - p) ** 2).sum(1) * ((b - p) ** 2).sum(1), 1e-300)
+    return int((area2 <= tolerance * scale).sum())
 
 
 def _attach_mesh_cache(obj: bpy.types.Object, path: Path, frame_start: int) -> None:
@@ -515,10 +564,7 @@ def _attach_mesh_cache(obj: bpy.types.Object, path: Path, frame_start: int) -> N
     mod.play_mode = "SCENE"
     mod.time_mode = "FRAME"
     mod.frame_start = frame_start  # the PC2's first frame plays at this scene frame
-    # Integrate: what the modifier receives (the mesh with its shape keys) is carried along
-    # with the cache, so facial and corrective shape keys keep playing on the baked motion;
-    # with no shape key it is the cache to float precision.
-    mod.deform_mode = "INTEGRATE"
+    mod.deform_mode = cache_deform_mode(obj)
     index = obj.modifiers.find(CACHE_MODIFIER)
     if index > 0:
         obj.modifiers.move(index, 0)  # first: the user's modifiers apply to the re-posed mesh

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shutil
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -120,9 +121,11 @@ def frame_mesh_paths(name: str, frames: list[int], folder: Path, fmt: str) -> li
     return [folder / f"{name.replace(' ', '_')}_{f:04d}.{fmt}" for f in frames]
 
 
-def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str) -> list[Path]:
+def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str,
+                       made: list[Path] | None = None) -> list[Path]:
     """The object's evaluated mesh (modifiers and caches applied) at each frame, one file each
-    (``frame_mesh_paths``). -> the files written"""
+    (``frame_mesh_paths``). ``made``: each file is added to it before it is written (so a job
+    that fails on a frame knows what it had started). -> the files written"""
     import trimesh
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -134,9 +137,28 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
             verts, tris = api.mesh_data(ev.to_mesh())
         finally:
             ev.to_mesh_clear()
+        if made is not None:
+            made.append(path)
         trimesh.Trimesh(verts, tris, process=False).export(str(path))
         written.append(path)
     return written
+
+
+def _refuse_taken_frames(name: str, frames: list[int], folder: Path, fmt: str) -> None:
+    taken = [p for p in frame_mesh_paths(name, frames, folder, fmt) if p.exists()]
+    if taken:
+        raise api.RigError(f"{taken[0]} exists ({len(taken)} of the frame files); pass --overwrite to replace them")
+
+
+def _save(blend: Path | None = None) -> None:
+    """Save the open file (as ``blend``); a failed save is one line, not Blender's traceback."""
+    try:
+        if blend is None:
+            bpy.ops.wm.save_mainfile()
+        else:
+            bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    except RuntimeError as exc:
+        raise api.RigError(f"cannot save {blend or bpy.data.filepath} ({str(exc).strip()[:200]})") from None
 
 
 def repose(argv: list[str]) -> Path:
@@ -154,46 +176,55 @@ def repose(argv: list[str]) -> Path:
     poses = api.read_poses(args.poses, root)  # ... and one made for another model or mesh here
     frames = sorted(f for f, _ in poses)
     mode = "KEEP" if args.mode == "keep" else "REMESH"
+    # The remesh object is named after the mesh (``api._attach_remesh``), so the frame files can
+    # be named before the bake: a user's file is never replaced without --overwrite.
+    shown_name = obj.name if mode == "KEEP" else f"{obj.name} CANOR remesh"
     if args.meshes != "none" and not args.overwrite:
-        # The remesh object is named after the mesh (``api._attach_remesh``), so its files can be
-        # named before the bake: a user's file is never replaced without --overwrite.
-        shown_name = obj.name if mode == "KEEP" else f"{obj.name} CANOR remesh"
-        taken = [p for p in frame_mesh_paths(shown_name, frames, out / "frames", args.meshes) if p.exists()]
-        if taken:
-            raise api.RigError(f"{taken[0]} exists ({len(taken)} of the frame files); pass --overwrite to replace them")
+        _refuse_taken_frames(shown_name, frames, out / "frames", args.meshes)
     for frame, pose in poses:
         api.set_pose(root, pose, frame)
     scene.frame_start, scene.frame_end = frames[0], frames[-1]
-    with _nothing_left_on_failure(blend) as made:
+    with _nothing_left_on_failure(blend, folders=(out, out / "frames")) as made:
         out.mkdir(parents=True, exist_ok=True)
         bpy.context.preferences.filepaths.save_version = 0  # this process only: no .blend1 next to the output
-        bpy.ops.wm.save_as_mainfile(filepath=str(blend))  # caches go next to it, referenced relatively
+        _save(blend)  # caches go next to it, referenced relatively
+        made.append(api.cache_file(root, mode))  # named by the new rig's id: never a file of the user's
         cache = api.bake(scene, root, frames[0], frames[-1], mode, args.resolution)
-        made.append(cache)
-        bpy.ops.wm.save_mainfile()
+        _save()
         if args.meshes != "none":
             shown = obj if mode == "KEEP" else next(c for c in root.children if c.canor.role == "REMESH")
-            made.extend(write_frame_meshes(scene, shown, frames, out / "frames", args.meshes))
+            if shown.name != shown_name and not args.overwrite:  # Blender renamed it (a name taken)
+                _refuse_taken_frames(shown.name, frames, out / "frames", args.meshes)
+            write_frame_meshes(scene, shown, frames, out / "frames", args.meshes, made=made)
     print(f"[canor] wrote {blend} and {cache}")
     return blend
 
 
 @contextlib.contextmanager
-def _nothing_left_on_failure(blend: Path) -> Iterator[list[Path]]:
+def _nothing_left_on_failure(blend: Path, folders: tuple[Path, ...] = ()) -> Iterator[list[Path]]:
     """Run the writing part of a job: if it fails, the files it made (the .blend, and what the
-    caller appends: the cache, frame files) are deleted and a .blend it replaced is put back."""
+    caller appends: the cache, frame files) are deleted, a .blend it replaced is put back, and
+    the ``folders`` it created are removed if they are empty."""
+    new_folders = [f for f in folders if not f.exists()]
+    had = blend.is_file()
+    there = os.path.lexists(blend)  # a dangling link is the user's too
     backup = blend.with_name(f".{blend.name}.canor-previous")
-    had = blend.exists()
     if had:
-        os.replace(blend, backup)
+        shutil.copy2(blend, backup)  # the original stays in place until the job's own save
     made: list[Path] = []
     try:
         yield made
     except BaseException:
-        for path in [blend, *made]:
-            Path(path).unlink(missing_ok=True)
+        for path in made:
+            with contextlib.suppress(OSError):  # (a folder in a file's place is not ours to remove)
+                Path(path).unlink(missing_ok=True)
         if had:
             os.replace(backup, blend)
+        elif not there:
+            blend.unlink(missing_ok=True)
+        for folder in sorted(new_folders, key=lambda f: len(f.parts), reverse=True):
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only if empty
         raise
     if had:
         backup.unlink(missing_ok=True)
@@ -208,9 +239,8 @@ def main(argv: list[str]) -> int:
     except (api.RigError, CanorError) as exc:
         print(f"canor_repose: error: {exc}", file=sys.stderr)
         return 1
-    except OSError as exc:  # an output that cannot be written (a full disk, a folder that is a file)
-        print(f"canor_repose: error: cannot write {exc.filename or 'the output'}: {exc.strerror or exc}",
-              file=sys.stderr)
+    except OSError as exc:  # a file that cannot be read or written (a full disk, a folder that is a file)
+        print(f"canor_repose: error: {exc.filename or 'a file'}: {exc.strerror or exc}", file=sys.stderr)
         return 1
     except SystemExit as exc:  # --help (argparse prints it, then exits)
         return exc.code if isinstance(exc.code, int) else 0

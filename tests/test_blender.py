@@ -11,6 +11,7 @@ bpy = pytest.importorskip("bpy")
 import canor_blender  # noqa: E402
 from canor_blender import api, cache, preview  # noqa: E402
 from canor_core import save_checkpoint  # noqa: E402
+from canor_core.inference import Normalization  # noqa: E402
 from training.toy import toy_rest  # noqa: E402
 
 
@@ -121,6 +122,7 @@ def test_bake_keep_my_mesh_writes_a_pc2_that_plays(scene, checkpoint, tmp_path):
     assert frames.shape == (3, len(rest), 3) and start == 1 and sampling == 1
     mod = obj.modifiers[0]
     assert mod.type == "MESH_CACHE" and mod.frame_start == 1 and mod.filepath.startswith("//")
+    assert mod.deform_mode == "OVERWRITE"  # no shape keys: the cache exactly
     sc.frame_set(1)
     at_rest = vertices(obj, evaluated=True)
     assert np.allclose(at_rest, frames[0], atol=1e-5)
@@ -150,9 +152,11 @@ def test_shape_keys_keep_playing_on_the_baked_motion(scene, checkpoint, tmp_path
     for frame, value in ((1, 0.0), (3, 1.0)):
         key.value = value
         key.keyframe_insert("value", frame=frame)
+    sc.frame_set(3)  # the key at 1 when rigging: the rig reads the basis all the same
+    assert np.array_equal(api.mesh_arrays(obj)[0], rest)
     root = api.rig_object(obj, checkpoint)
     _, rig = api.load_rig(root)
-    assert np.allclose(rig.normalization.to_object(rig.normalization.to_normalized(rest)), rest, atol=1e-5)
+    assert np.allclose(rig.normalization.center, Normalization.of_points(rest).center, atol=1e-6)
     move_blob(root, 3, (0.0, 0.0, 0.15))
     frames, _, _ = cache.read_pc2(api.bake(sc, root))
     assert obj.modifiers[0].deform_mode == "INTEGRATE"
@@ -163,6 +167,30 @@ def test_shape_keys_keep_playing_on_the_baked_motion(scene, checkpoint, tmp_path
     assert np.allclose(offset[~lifted], 0.0, atol=1e-5)
     lift = np.linalg.norm(offset[lifted], axis=1)  # carried in each face's frame: bent at the key's rim
     assert abs(np.median(lift) - 0.05) < 0.01 and lift.min() > 0.02
+
+
+def test_shape_keys_play_only_where_blenders_integrate_mode_is_sound():
+    """Integrate gives NaN at a corner in line with its neighbours (a mid-edge vertex): such a
+    mesh, and a mesh without shape keys, is played with Overwrite."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+    def mesh(verts, face, keys):
+        me = bpy.data.meshes.new("m")
+        me.from_pydata(verts, [], [face])
+        obj = bpy.data.objects.new("m", me)
+        bpy.context.scene.collection.objects.link(obj)
+        if keys:
+            obj.shape_key_add(name="Basis")
+            obj.shape_key_add(name="Smile")
+        return obj
+
+    quad = [(0, 0, 0), (2, 0, 0), (2, 1, 0), (0, 1, 0)]
+    mid_edge = [(0, 0, 0), (1, 0, 0), (2, 0, 0), (2, 1, 0), (0, 1, 0)]
+    assert api.degenerate_corners(mesh(quad, range(4), False).data) == 0
+    assert api.degenerate_corners(mesh(mid_edge, range(5), False).data) == 1
+    assert api.cache_deform_mode(mesh(quad, range(4), False)) == "OVERWRITE"
+    assert api.cache_deform_mode(mesh(quad, range(4), True)) == "INTEGRATE"
+    assert api.cache_deform_mode(mesh(mid_edge, range(5), True)) == "OVERWRITE"
 
 
 def test_rig_in_edit_mode_reads_the_mesh_as_edited(scene, checkpoint):
@@ -188,12 +216,14 @@ def test_a_copy_of_a_rigged_mesh_follows_its_own_rig_only(scene, checkpoint):
     follows its own rig and not the original's, and removing its rig leaves no constraint."""
     sc, obj = scene
     first = api.rig_object(obj, checkpoint)
+    api.bake(sc, first)
     copy = obj.copy()
     copy.data = obj.data.copy()
     sc.collection.objects.link(copy)
     assert [c.target for c in copy.constraints] == [first]  # what Blender's duplicate does
     second = api.rig_object(copy, checkpoint)
     assert [(c.name, c.target) for c in copy.constraints] == [(api.FOLLOW_CONSTRAINT, second)]
+    assert api.CACHE_MODIFIER in obj.modifiers and api.CACHE_MODIFIER not in copy.modifiers  # not its bake
     bpy.context.view_layer.update()
     before = np.asarray(copy.matrix_world).copy()
     first.location.x += 1.0

@@ -139,7 +139,15 @@ out["frames_taken"]["kept"] = (work / "out_frames_taken" / "frames" / "toy_0003.
 (work / "out_frames_blocked").mkdir()
 (work / "out_frames_blocked" / "frames").write_text("a file where the frames folder goes\n")
 run("frames_blocked", work / "toy.obj", extra=("--meshes", "obj"))
-err = io.StringIO()
+# --overwrite over a finished job, failing on the second frame file (a folder in its place): the
+# first job's .blend is put back byte for byte, the new cache and the first frame file are gone.
+run("restore", work / "toy.obj")
+first = (work / "out_restore" / "toy_canor.blend").read_bytes()
+out["restore_first"] = out["restore"]
+(work / "out_restore" / "frames" / "toy_0002.obj").mkdir(parents=True)
+run("restore", work / "toy.obj", extra=("--meshes", "obj", "--overwrite"))
+out["restore"]["same_blend"] = (work / "out_restore" / "toy_canor.blend").read_bytes() == first
+out["restore"]["frames"] = sorted(p.name for p in (work / "out_restore" / "frames").iterdir())
 with contextlib.redirect_stdout(io.StringIO()):
     out["help"] = cli.main(["--help"])
 print("RESULT " + json.dumps(out))
@@ -178,8 +186,12 @@ def test_installed_cli_reposes_every_input_kind_and_refuses_bad_input(tmp_path, 
     # A user's frame file is not replaced without --overwrite; a job that fails while writing
     # (here the frames folder is a file) leaves nothing behind, not even its .blend and cache.
     for kind, message, left in (("frames_taken", "pass --overwrite", ["frames"]),
-                                ("frames_blocked", "cannot write", ["frames"])):
+                                ("frames_blocked", "File exists", ["frames"])):
         assert out[kind]["rc"] == 1 and len(out[kind]["err"]) == 1, (kind, out[kind])
         assert message in out[kind]["err"][0] and out[kind]["written"] == left, (kind, out[kind])
     assert out["frames_taken"]["kept"] == "mine\n"
+    first, again = out["restore_first"], out["restore"]
+    assert first["rc"] == 0 and again["rc"] == 1 and len(again["err"]) == 1, (first, again)
+    assert again["same_blend"] and again["frames"] == ["toy_0002.obj"], again
+    assert again["written"] == sorted([*first["written"], "frames"]), (first, again)  # the old cache, no new one
     assert out["help"] == 0
