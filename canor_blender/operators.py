@@ -94,8 +94,14 @@ class CANOR_OT_remove_rig(_RigAction, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def act(self, context, root):
+        animated = sum(b.animation_data is not None and b.animation_data.action is not None
+                       for b in root.children if b.canor.role == "BLOB")
+        name = root.name
         preview.clear(root)
         api.remove_rig(root)
+        if animated:  # the keyframes were on the empties: say so, and how to keep them next time
+            self.report({"WARNING"}, f"CANOR: removed rig '{name}' with the keyframes of its {animated} animated "
+                                     "empties (Export poses keeps them for Import poses on a new rig)")
 
 
 class CANOR_OT_bake(bpy.types.Operator):

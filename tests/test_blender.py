@@ -251,7 +251,7 @@ def test_save_reload_and_bake_again_gives_the_same_cache(scene, checkpoint, tmp_
     assert np.allclose(cache.read_pc2(again)[0], before, atol=1e-6)
 
 
-def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint):
+def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint, capfd):
     sc, obj = scene
     v0, m0 = vertices(obj).copy(), np.asarray(obj.matrix_world).copy()
     mods0 = [m.name for m in obj.modifiers]
@@ -260,7 +260,9 @@ def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint):
     api.bake(sc, root)
     api.bake(sc, root, mode="REMESH", resolution=32)
     bpy.context.view_layer.objects.active = root
+    capfd.readouterr()
     assert bpy.ops.canor.remove_rig() == {"FINISHED"}
+    assert "keyframes of its 1 animated empties" in capfd.readouterr().out  # the animator is told
     bpy.context.view_layer.update()
     assert [o.name for o in bpy.data.objects] == ["toy"]
     assert [m.name for m in obj.modifiers] == mods0 and len(obj.constraints) == 0
