@@ -275,13 +275,19 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     # follow both rigs, and play the original's bake until its own.
     for con in _follow_constraints(obj):
         obj.constraints.remove(con)
-    for mod in [m for m in obj.modifiers if m.type == "MESH_CACHE" and m.name == CACHE_MODIFIER]:
-        obj.modifiers.remove(mod)
+    _remove_cache_modifier(obj)
     follow = obj.constraints.new("CHILD_OF")
     follow.name = FOLLOW_CONSTRAINT
     follow.target = root
     follow.inverse_matrix = root.matrix_world.inverted_safe()
     return root
+
+
+def _remove_cache_modifier(obj: bpy.types.Object) -> None:
+    """Remove the rig's Mesh Cache modifier (found by its name, which is unique on an object)."""
+    mod = obj.modifiers.get(CACHE_MODIFIER)
+    if mod is not None:
+        obj.modifiers.remove(mod)
 
 
 def _follow_constraints(obj: bpy.types.Object, root: bpy.types.Object | None = None) -> list:
@@ -321,8 +327,7 @@ def remove_rig(root: bpy.types.Object) -> None:
     remove_armature(root)
     source = root.canor.source
     if source is not None:
-        for mod in [m for m in source.modifiers if m.name == CACHE_MODIFIER]:
-            source.modifiers.remove(mod)
+        _remove_cache_modifier(source)
         for con in _follow_constraints(source, root):
             source.constraints.remove(con)
     for child in list(root.children):
@@ -516,7 +521,7 @@ def cache_deform_mode(obj: bpy.types.Object) -> str:
     """How the Mesh Cache plays the bake: "INTEGRATE" where the mesh has shape keys, so that
     facial and corrective shapes keep playing on the baked motion (Blender carries what the
     modifier receives along in each face corner's frame), else "OVERWRITE" (the cache exactly,
-    and about 14 × faster to play). Integrate turns a vertex into NaN at a corner whose two
+    and faster to play). Integrate turns a vertex into NaN at a corner whose two
     neighbours lie in line with it (a vertex in the middle of an edge, a zero-area face): there
     a mesh with shape keys is played with Overwrite too, and the keys do not play."""
     keys = obj.data.shape_keys
@@ -618,6 +623,11 @@ def _write_alembic(scene: bpy.types.Scene, path: Path, frames: range, meshes: li
             scene.frame_set(current)
 
 
+def remesh_name(source_name: str) -> str:
+    """The name a rig's remesh object is given (Blender adds ".001" if it is taken)."""
+    return f"{source_name} CANOR remesh"
+
+
 def _attach_remesh(root: bpy.types.Object, path: Path) -> bpy.types.Object:
     """The rig's remesh object playing the Alembic file (created on the first bake)."""
     existing = next((c for c in root.children if c.canor.role == "REMESH"), None)
@@ -634,7 +644,7 @@ def _attach_remesh(root: bpy.types.Object, path: Path) -> bpy.types.Object:
     mod = next((m for m in obj.modifiers if m.type == "MESH_SEQUENCE_CACHE"), None)
     if mod is None:
         raise RigError(f"{path} imported as a static mesh: Blender's Alembic exporter dropped the animation")
-    obj.name = f"{root.canor.source.name} CANOR remesh"
+    obj.name = remesh_name(root.canor.source.name)
     obj.data.name = obj.name
     mod.cache_file.filepath = _blend_path(path)
     for coll in list(obj.users_collection):

@@ -176,9 +176,9 @@ def repose(argv: list[str]) -> Path:
     poses = api.read_poses(args.poses, root)  # ... and one made for another model or mesh here
     frames = sorted(f for f, _ in poses)
     mode = "KEEP" if args.mode == "keep" else "REMESH"
-    # The remesh object is named after the mesh (``api._attach_remesh``), so the frame files can
-    # be named before the bake: a user's file is never replaced without --overwrite.
-    shown_name = obj.name if mode == "KEEP" else f"{obj.name} CANOR remesh"
+    # The remesh object is named after the mesh (``api.remesh_name``), so the frame files can be
+    # named before the bake: a user's file is never replaced without --overwrite.
+    shown_name = obj.name if mode == "KEEP" else api.remesh_name(obj.name)
     if args.meshes != "none" and not args.overwrite:
         _refuse_taken_frames(shown_name, frames, out / "frames", args.meshes)
     for frame, pose in poses:
