@@ -24,15 +24,24 @@ def voxel_weight_loss(grid_weights: torch.Tensor, grid_occupancy: torch.Tensor) 
     return (1.0 - F.cosine_similarity(grid_weights, grid_occupancy, dim=-1, eps=1e-8)).mean()
 
 
-def surface_reach_loss(surface: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+def surface_reach_loss(surface: torch.Tensor, centres: torch.Tensor, power: float = 1.0) -> torch.Tensor:
     """L_reach: the mean distance from each surface sample to its nearest blob centre.
 
     A k-medians objective over the surface: it is lowest when the centres spread over the
     surface by area, so a thin part (a leg, an arm) draws a blob of its own, where the
     volume-weighted terms (L_recon, L_vox, L_cover) let a few large blobs cover it from the
-    body. Shapes: surface (B, N, 3), centres (B, K, 3) -> ()
+    body. With ``power`` p > 1 it is the power mean (mean d^p)^(1/p) of each shape's distances
+    instead: the farthest samples weigh most (p -> inf is the k-center objective, the worst-held
+    sample), so a part with little area (a forearm beside a large head) is not left to a centre
+    on its neighbour. Same units as p = 1, and p = 1 is the plain mean.
+    Shapes: surface (B, N, 3), centres (B, K, 3) -> ()
     """
-    return torch.cdist(surface, centres).min(-1).values.mean()
+    if power < 1:
+        raise ValueError(f"reach power must be at least 1, got {power}")
+    d = torch.cdist(surface, centres).min(-1).values  # (B, N)
+    if power == 1:
+        return d.mean()
+    return d.pow(power).mean(-1).pow(1.0 / power).mean()
 
 
 def turn_consistency_loss(turned: Blobs, upright: Blobs, turn: torch.Tensor, centre: torch.Tensor,
@@ -53,7 +62,7 @@ def turn_consistency_loss(turned: Blobs, upright: Blobs, turn: torch.Tensor, cen
 
 def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Tensor,
                lambda_vox: float, lambda_cover: float = 0.0, lambda_reach: float = 0.0,
-               surface: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+               surface: torch.Tensor | None = None, reach_power: float = 1.0) -> dict[str, torch.Tensor]:
     """L = L_recon + λ_vox · L_vox (+ λ_cover · L_cover), with the terms for logging.
 
     L_cover (a deviation, off at 0) is L_vox's cosine taken at the training queries instead of
@@ -62,7 +71,8 @@ def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Ten
     outside the shape, so the term needs the right radius and centre for each part.
 
     L_reach (a deviation, off at 0; ``surface_reach_loss``) needs ``surface``, the target
-    frame's surface samples (B, N, 3), whose pose the blobs of ``outputs`` carry.
+    frame's surface samples (B, N, 3), whose pose the blobs of ``outputs`` carry; ``reach_power``
+    is its power mean's p.
     """
     recon = reconstruction_loss(outputs["logits"], occupancy)
     vox = voxel_weight_loss(outputs["grid_weights"], grid_occupancy)
@@ -75,7 +85,7 @@ def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Ten
     if lambda_reach:
         if surface is None:
             raise ValueError("lambda_reach needs the target's surface samples")
-        reach = surface_reach_loss(surface, outputs["blobs"].x)
+        reach = surface_reach_loss(surface, outputs["blobs"].x, reach_power)
         loss = loss + lambda_reach * reach
         terms["reach"] = reach
     return {"loss": loss, **terms}

@@ -74,6 +74,9 @@ class TrainConfig:
     # λ of L_reach, the mean distance from the target's surface samples to the nearest blob
     # centre (a deviation; 0 = off): see training.losses.surface_reach_loss.
     lambda_reach: float = 0.0
+    # p of L_reach's power mean over the surface samples (1 = the mean; larger weighs the samples
+    # farthest from every centre most, the thin parts): see training.losses.surface_reach_loss.
+    reach_power: float = 1.0
     # Stretch augmentation (a deviation; 0 = off): each training pair is stretched along x, y, z
     # by factors in [1 - stretch, 1 + stretch], a new identity for real data with few of them; see
     # training.data.PairSampler.
@@ -419,7 +422,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             outputs = net(batch["source"], batch["target"], batch["queries"])
         outputs = {k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in outputs.items()}
         terms = canor_loss(outputs, batch["occupancy"], batch["grid_occupancy"], cfg.lambda_vox,
-                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3])
+                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3], cfg.reach_power)
         if cfg.lambda_turn:
             terms["turn"] = turn_term(model, outputs["target"]["blobs"], batch, cfg)
             terms["loss"] = terms["loss"] + cfg.lambda_turn * terms["turn"]
