@@ -163,3 +163,54 @@ def test_mixed_procedural_identities_join_only_the_real_training_pairs(tmp_path,
     for bad in ({"data_dir": None}, {"mix_share": 1.0}):
         with pytest.raises(ConfigError, match="mix"):
             load_data(small(tmp_path, cache, **{"data_dir": str(folder), "mix_category": "fish", **bad}))
+
+
+def test_reseed_moves_the_most_crowded_token_to_the_surface_held_worst():
+    """Every token attends to a large body; the one whose blob is nearest another is given the
+    features of the samples no centre holds (a far, small part), and then attends there; its
+    optimizer moments are cleared and the other tokens are left as they were."""
+    import torch
+
+    from training.reseed import reseed_token
+
+    gen = torch.Generator().manual_seed(0)
+    C, K = 16, 4
+    body = torch.rand(2, 60, 3, generator=gen) * 0.3  # (B, 60, 3)
+    part = torch.tensor([1.0, 0.0, 0.0]) + torch.rand(2, 4, 3, generator=gen) * 0.05
+    surface = torch.cat([body, part], 1)  # (B, 64, 3)
+    e = torch.eye(C)
+    features = torch.cat([e[0].expand(2, 60, C), e[1].expand(2, 4, C)], 1) * 3.0
+    features = features + 0.1 * torch.randn(features.shape, generator=gen)
+    codebook = torch.nn.Parameter(8.0 * (e[0] + 0.3 * torch.randn(K, C, generator=gen)))
+
+    def centres():
+        W = torch.einsum("kc,bnc->bkn", codebook, features).div(C ** 0.5).softmax(-1)
+        return W @ surface  # (B, K, 3)
+
+    before = centres()
+    assert (torch.cdist(surface[:, 60:], before).min(-1).values > 0.5).all()  # the part has no blob
+    opt = torch.optim.AdamW([codebook], lr=1e-3)
+    codebook.sum().backward()
+    opt.step()
+    kept = codebook.detach().clone()
+    gaps = torch.cdist(before, before) + torch.eye(K) * 1e9
+    crowded = int(gaps.min(-1).values.mean(0).argmin())
+    moved = reseed_token(codebook, before, surface, features, opt)
+    assert moved["token"] == crowded and moved["worst"] > 0.5
+    after = centres()
+    assert torch.linalg.norm(after[:, crowded] - torch.tensor([1.0, 0.0, 0.0]), dim=-1).max() < 0.1
+    others = [k for k in range(K) if k != crowded]
+    assert torch.equal(codebook[others], kept[others])
+    assert torch.isclose(codebook[crowded].norm(), kept[others].norm(dim=-1).mean())
+    state = opt.state[codebook]
+    assert state["exp_avg"][crowded].abs().sum() == 0 and state["exp_avg_sq"][crowded].abs().sum() == 0
+    assert state["exp_avg"][others].abs().sum() > 0
+
+
+def test_reseed_runs_in_training_on_its_schedule(tmp_path, cache):
+    """reseed_every moves a token every that many steps up to reseed_until of the run, logged."""
+    lines = []
+    result = train(small(tmp_path, cache, reseed_every=3, reseed_until=0.5), log=lines.append)
+    assert result["step"] == 12
+    moved = [ln for ln in lines if "re-seeded token" in ln]
+    assert [ln.split(":")[0] for ln in moved] == ["[train] step 3", "[train] step 6"]

@@ -34,6 +34,7 @@ from canor_core.errors import CanorError, ConfigError
 
 from .data import CategoryData, PairSampler, SampleSpec, load_mesh_category, load_procedural
 from .losses import canor_loss, turn_consistency_loss
+from .reseed import reseed_token
 from .state import load_train_state, read_train_state, save_train_state
 
 
@@ -77,6 +78,11 @@ class TrainConfig:
     # p of L_reach's power mean over the surface samples (1 = the mean; larger weighs the samples
     # farthest from every centre most, the thin parts): see training.losses.surface_reach_loss.
     reach_power: float = 1.0
+    # Codebook re-seeding (a deviation; 0 = off): every this many steps, up to reseed_until of the
+    # run, the token whose blob is nearest another attends to the surface held worst instead;
+    # see training.reseed.
+    reseed_every: int = 0
+    reseed_until: float = 0.5
     # Stretch augmentation (a deviation; 0 = off): each training pair is stretched along x, y, z
     # by factors in [1 - stretch, 1 + stretch], a new identity for real data with few of them; see
     # training.data.PairSampler.
@@ -432,6 +438,13 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         lr = sched.get_last_lr()[0]  # the rate this step used
         opt.step()
         step += 1
+        if cfg.reseed_every and step % cfg.reseed_every == 0 and step <= cfg.reseed_until * cfg.steps:
+            moved = reseed_token(model.encoder.codebook, outputs["target"]["blobs"].x.detach(),
+                                 batch["target"][..., :3], outputs["target"]["features"].detach(), opt)
+            if env.enabled:  # every rank moves the token rank 0 chose
+                dist.broadcast(model.encoder.codebook.data, 0)
+            say(f"[train] step {step}: re-seeded token {moved['token']} (its blob {moved['crowding']:.3f} from the "
+                f"nearest other) to the surface held worst ({moved['worst']:.3f} from every centre)")
         if step < cfg.steps:  # one-cycle is defined for total_steps updates, not one more
             sched.step()
         losses.append({k: v.item() for k, v in terms.items()} | {"grad_norm": float(grad_norm)})
