@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import torch
 
+from .losses import reach_distances
+
 
 @torch.no_grad()
 def reseed_token(codebook: torch.nn.Parameter, centres: torch.Tensor, surface: torch.Tensor,
-                 features: torch.Tensor, optimizer: torch.optim.Optimizer | None = None) -> dict:
+                 features: torch.Tensor, optimizer: torch.optim.Optimizer | None = None,
+                 normals: torch.Tensor | None = None, scale: float = 4.0) -> dict:
     """Re-seed one codebook row in place, and clear its optimizer moments.
 
     ``centres`` (B, K, 3): the blob centres read from the frames whose surface samples are
@@ -35,12 +38,18 @@ def reseed_token(codebook: torch.nn.Parameter, centres: torch.Tensor, surface: t
     gaps = torch.cdist(centres, centres) + torch.eye(K, dtype=centres.dtype, device=centres.device) * 1e9
     crowding = gaps.min(-1).values.mean(0)  # (K,)
     token = int(crowding.argmin())
-    held = torch.cdist(surface, centres).min(-1).values  # (B, N)
+    held = reach_distances(surface, centres, normals)[0]  # (B, N)
     worst = held.argmax(-1)  # (B,)
+    frame = int(held.gather(1, worst[:, None]).argmax())  # the frame whose worst sample is held worst
     picked = features[torch.arange(features.shape[0], device=features.device), worst]  # (B, C)
-    direction = torch.nn.functional.normalize(torch.nn.functional.normalize(picked, dim=-1).mean(0), dim=0)
+    # The query must single these samples out: the attention favours points by q · F, so the
+    # direction is what sets them apart from the frame's mean feature, not their feature itself
+    # (which a larger-normed feature elsewhere would out-score).
+    # One frame's: the frames of a batch are held worst on different parts, and a mean of their
+    # directions singles out none of them.
+    direction = torch.nn.functional.normalize(picked[frame] - features[frame].mean(0), dim=0)
     others = torch.cat([codebook[:token], codebook[token + 1:]])
-    codebook[token] = direction * others.norm(dim=-1).mean()
+    codebook[token] = direction * others.norm(dim=-1).mean() * scale
     if optimizer is not None:
         for moment in optimizer.state.get(codebook, {}).values():
             if isinstance(moment, torch.Tensor) and moment.shape == codebook.shape:

@@ -78,6 +78,9 @@ class TrainConfig:
     # p of L_reach's power mean over the surface samples (1 = the mean; larger weighs the samples
     # farthest from every centre most, the thin parts): see training.losses.surface_reach_loss.
     reach_power: float = 1.0
+    # L_reach counts a sample's distance only beyond its local radius (needs model.point_normals):
+    # see training.losses.local_radius.
+    reach_thickness: bool = False
     # Codebook re-seeding (a deviation; 0 = off): every this many steps, up to reseed_until of the
     # run, the token whose blob is nearest another attends to the surface held worst instead;
     # see training.reseed.
@@ -428,7 +431,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             outputs = net(batch["source"], batch["target"], batch["queries"])
         outputs = {k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in outputs.items()}
         terms = canor_loss(outputs, batch["occupancy"], batch["grid_occupancy"], cfg.lambda_vox,
-                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3], cfg.reach_power)
+                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3], cfg.reach_power,
+                           batch["target"][..., 3:6] if cfg.reach_thickness else None)
         if cfg.lambda_turn:
             terms["turn"] = turn_term(model, outputs["target"]["blobs"], batch, cfg)
             terms["loss"] = terms["loss"] + cfg.lambda_turn * terms["turn"]
@@ -440,7 +444,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         step += 1
         if cfg.reseed_every and step % cfg.reseed_every == 0 and step <= cfg.reseed_until * cfg.steps:
             moved = reseed_token(model.encoder.codebook, outputs["target"]["blobs"].x.detach(),
-                                 batch["target"][..., :3], outputs["target"]["features"].detach(), opt)
+                                 batch["target"][..., :3], outputs["target"]["features"].detach(), opt,
+                                 batch["target"][..., 3:6] if cfg.reach_thickness else None)
             if env.enabled:  # every rank moves the token rank 0 chose
                 dist.broadcast(model.encoder.codebook.data, 0)
             say(f"[train] step {step}: re-seeded token {moved['token']} (its blob {moved['crowding']:.3f} from the "
