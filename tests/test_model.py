@@ -191,24 +191,6 @@ def test_reach_term_is_off_by_default_and_draws_a_blob_to_an_unheld_part():
         canor_loss(outputs, occupancy, grid_occupancy, 0.1, lambda_reach=2.0)
 
 
-def test_reach_power_gives_a_part_with_little_area_its_own_centre():
-    """With p = 1 (k-medians) two centres on a large body beat one on the body and one on a
-    thin part farther off that has one sample in 41; the power mean of p = 4 weighs the far
-    sample most and prefers the thin part held. p = 1 is the plain mean; p < 1 is refused."""
-    from training.losses import surface_reach_loss
-    body = torch.stack([torch.linspace(0.0, 0.3, 40), torch.zeros(40), torch.zeros(40)], -1)
-    surface = torch.cat([body, torch.tensor([[1.0, 0, 0]])])[None]  # (1, 41, 3)
-    both_on_body = torch.tensor([[[0.075, 0, 0], [0.225, 0, 0]]])
-    part_held = torch.tensor([[[0.15, 0, 0], [1.0, 0, 0]]])
-    assert surface_reach_loss(surface, both_on_body) < surface_reach_loss(surface, part_held)
-    assert surface_reach_loss(surface, part_held, 4.0) < surface_reach_loss(surface, both_on_body, 4.0)
-    d = torch.cdist(surface, both_on_body).min(-1).values
-    assert torch.isclose(surface_reach_loss(surface, both_on_body, 1.0), d.mean())
-    assert torch.isclose(surface_reach_loss(surface, both_on_body, 4.0), d.pow(4).mean().pow(0.25))
-    with pytest.raises(ValueError, match="power"):
-        surface_reach_loss(surface, both_on_body, 0.5)
-
-
 def test_turn_term_is_zero_for_blobs_that_turn_with_the_body_and_grows_with_the_error():
     """L_turn holds the blobs read from a turned frame to the upright frame's blobs turned:
     zero when centres and rotations turned with it (q and -q alike), about 1 for rotations

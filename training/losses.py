@@ -24,50 +24,15 @@ def voxel_weight_loss(grid_weights: torch.Tensor, grid_occupancy: torch.Tensor) 
     return (1.0 - F.cosine_similarity(grid_weights, grid_occupancy, dim=-1, eps=1e-8)).mean()
 
 
-def local_radius(surface: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
-    """Each surface sample's local radius of the shape: half the distance to the nearest sample
-    whose outward normal faces the other way (n · n' < -0.5), the far side of the part it is on
-    (about r on a limb of radius r, 0.87 R on a ball of radius R). A sample with no such sample
-    gets the largest distance of its shape. Shapes: surface, normals (B, N, 3) -> (B, N)"""
-    gaps = torch.cdist(surface, surface)  # (B, N, N)
-    facing = torch.einsum("bnc,bmc->bnm", normals, normals) < -0.5
-    far = gaps.amax((1, 2), keepdim=True).expand_as(gaps)
-    return 0.5 * torch.where(facing, gaps, far).amin(-1)
-
-
-def surface_reach_loss(surface: torch.Tensor, centres: torch.Tensor, power: float = 1.0,
-                       normals: torch.Tensor | None = None) -> torch.Tensor:
+def surface_reach_loss(surface: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     """L_reach: the mean distance from each surface sample to its nearest blob centre.
 
     A k-medians objective over the surface: it is lowest when the centres spread over the
     surface by area, so a thin part (a leg, an arm) draws a blob of its own, where the
     volume-weighted terms (L_recon, L_vox, L_cover) let a few large blobs cover it from the
-    body. With ``power`` p > 1 it is the power mean (mean d^p)^(1/p) of each shape's distances
-    instead: the farthest samples weigh most (p -> inf is the k-center objective, the worst-held
-    sample), so a part with little area (a forearm beside a large head) is not left to a centre
-    on its neighbour. Same units as p = 1, and p = 1 is the plain mean.
-
-    With ``normals`` (the samples' outward unit normals) a sample's distance counts only beyond
-    its ``local_radius``: a centre inside a part as far as the part is thick holds it. Without
-    that, the samples held worst are on the largest part (a big head's surface is far from any
-    centre inside it), and the term asks for more blobs there, not on the thin limbs.
-    Shapes: surface (B, N, 3), centres (B, K, 3), normals (B, N, 3) -> ()
+    body. Shapes: surface (B, N, 3), centres (B, K, 3) -> ()
     """
-    return reach_distances(surface, centres, normals, power)[1]
-
-
-def reach_distances(surface: torch.Tensor, centres: torch.Tensor, normals: torch.Tensor | None = None,
-                    power: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
-    """Each sample's distance to its nearest centre beyond its local radius (or all of it, with
-    no normals), and their power mean (``surface_reach_loss``). -> (B, N), ()"""
-    if power < 1:
-        raise ValueError(f"reach power must be at least 1, got {power}")
-    d = torch.cdist(surface, centres).min(-1).values  # (B, N)
-    if normals is not None:
-        d = torch.relu(d - local_radius(surface, normals))
-    if power == 1:
-        return d, d.mean()
-    return d, d.pow(power).mean(-1).clamp_min(1e-20).pow(1.0 / power).mean()
+    return torch.cdist(surface, centres).min(-1).values.mean()
 
 
 def turn_consistency_loss(turned: Blobs, upright: Blobs, turn: torch.Tensor, centre: torch.Tensor,
@@ -88,8 +53,7 @@ def turn_consistency_loss(turned: Blobs, upright: Blobs, turn: torch.Tensor, cen
 
 def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Tensor,
                lambda_vox: float, lambda_cover: float = 0.0, lambda_reach: float = 0.0,
-               surface: torch.Tensor | None = None, reach_power: float = 1.0,
-               normals: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+               surface: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """L = L_recon + λ_vox · L_vox (+ λ_cover · L_cover), with the terms for logging.
 
     L_cover (a deviation, off at 0) is L_vox's cosine taken at the training queries instead of
@@ -98,9 +62,7 @@ def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Ten
     outside the shape, so the term needs the right radius and centre for each part.
 
     L_reach (a deviation, off at 0; ``surface_reach_loss``) needs ``surface``, the target
-    frame's surface samples (B, N, 3), whose pose the blobs of ``outputs`` carry; ``reach_power``
-    is its power mean's p, ``normals`` the samples' normals when distances count beyond each
-    sample's local radius.
+    frame's surface samples (B, N, 3), whose pose the blobs of ``outputs`` carry.
     """
     recon = reconstruction_loss(outputs["logits"], occupancy)
     vox = voxel_weight_loss(outputs["grid_weights"], grid_occupancy)
@@ -113,7 +75,7 @@ def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Ten
     if lambda_reach:
         if surface is None:
             raise ValueError("lambda_reach needs the target's surface samples")
-        reach = surface_reach_loss(surface, outputs["blobs"].x, reach_power, normals)
+        reach = surface_reach_loss(surface, outputs["blobs"].x)
         loss = loss + lambda_reach * reach
         terms["reach"] = reach
     return {"loss": loss, **terms}

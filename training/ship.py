@@ -207,10 +207,8 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
                    "ablation in docs/experiments/2026-12-14-cover-term.md)")
     if (train_config or {}).get("lambda_reach"):
         out.append(f"a surface-reach term (`lambda_reach` = {train_config['lambda_reach']}: the mean distance from "
-                   "the surface samples to the nearest blob centre, so that thin parts draw blobs of their own"
-                   + (f", as the power mean of p = {train_config['reach_power']}, which weighs the samples "
-                      "farthest from every centre most" if train_config.get("reach_power", 1) != 1 else "")
-                   + "; ablation in docs/experiments/2026-12-14-reach-term.md)")
+                   "the surface samples to the nearest blob centre, so that thin parts draw blobs of their own; "
+                   "ablation in docs/experiments/2026-12-14-reach-term.md)")
     if (train_config or {}).get("stretch"):
         out.append(f"stretch augmentation (`stretch` = {train_config['stretch']}: each training pair is stretched "
                    "along x, y and z by its own factors, a new identity; "

@@ -34,7 +34,6 @@ from canor_core.errors import CanorError, ConfigError
 
 from .data import CategoryData, PairSampler, SampleSpec, load_mesh_category, load_procedural
 from .losses import canor_loss, turn_consistency_loss
-from .reseed import reseed_token
 from .state import load_train_state, read_train_state, save_train_state
 
 
@@ -75,17 +74,6 @@ class TrainConfig:
     # λ of L_reach, the mean distance from the target's surface samples to the nearest blob
     # centre (a deviation; 0 = off): see training.losses.surface_reach_loss.
     lambda_reach: float = 0.0
-    # p of L_reach's power mean over the surface samples (1 = the mean; larger weighs the samples
-    # farthest from every centre most, the thin parts): see training.losses.surface_reach_loss.
-    reach_power: float = 1.0
-    # L_reach counts a sample's distance only beyond its local radius (needs model.point_normals):
-    # see training.losses.local_radius.
-    reach_thickness: bool = False
-    # Codebook re-seeding (a deviation; 0 = off): every this many steps, up to reseed_until of the
-    # run, the token whose blob is nearest another attends to the surface held worst instead;
-    # see training.reseed.
-    reseed_every: int = 0
-    reseed_until: float = 0.5
     # Stretch augmentation (a deviation; 0 = off): each training pair is stretched along x, y, z
     # by factors in [1 - stretch, 1 + stretch], a new identity for real data with few of them; see
     # training.data.PairSampler.
@@ -431,8 +419,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             outputs = net(batch["source"], batch["target"], batch["queries"])
         outputs = {k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in outputs.items()}
         terms = canor_loss(outputs, batch["occupancy"], batch["grid_occupancy"], cfg.lambda_vox,
-                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3], cfg.reach_power,
-                           batch["target"][..., 3:6] if cfg.reach_thickness else None)
+                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3])
         if cfg.lambda_turn:
             terms["turn"] = turn_term(model, outputs["target"]["blobs"], batch, cfg)
             terms["loss"] = terms["loss"] + cfg.lambda_turn * terms["turn"]
@@ -442,14 +429,6 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         lr = sched.get_last_lr()[0]  # the rate this step used
         opt.step()
         step += 1
-        if cfg.reseed_every and step % cfg.reseed_every == 0 and step <= cfg.reseed_until * cfg.steps:
-            moved = reseed_token(model.encoder.codebook, outputs["target"]["blobs"].x.detach(),
-                                 batch["target"][..., :3], outputs["target"]["features"].detach(), opt,
-                                 batch["target"][..., 3:6] if cfg.reach_thickness else None)
-            if env.enabled:  # every rank moves the token rank 0 chose
-                dist.broadcast(model.encoder.codebook.data, 0)
-            say(f"[train] step {step}: re-seeded token {moved['token']} (its blob {moved['crowding']:.3f} from the "
-                f"nearest other) to the surface held worst ({moved['worst']:.3f} from every centre)")
         if step < cfg.steps:  # one-cycle is defined for total_steps updates, not one more
             sched.step()
         losses.append({k: v.item() for k, v in terms.items()} | {"grad_norm": float(grad_norm)})
