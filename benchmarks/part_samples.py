@@ -1,6 +1,7 @@
 """What the encoder sees of each part: surface samples, blobs and how well the blobs hold it.
 
     python benchmarks/part_samples.py characters
+    python benchmarks/part_samples.py characters --temperature 2   # every token's attention sharpened
     python benchmarks/part_samples.py animals --parts '^(Front|Back)(Upper|Lower)Leg\\.[LR]$|^Head$|^Body$'
 
 For the first test source of each test identity of a bundled model's card (parts from the skin,
@@ -68,9 +69,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("model", help="bundled model name or checkpoint (its card's test split is read)")
     parser.add_argument("--parts", default=BAR, help="regular expression of the part names to report")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--temperature", type=float, default=1.0,
+                        help="scale the codebook by this (sharpens every token's attention by it; 1: as trained)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     rigger = Rigger.load(args.model)
+    rigger.model.encoder.codebook.data *= args.temperature
     sequences = run_test_sequences(rigger.metadata["train_config"], log=lambda *_: None)
     sources = {}
     for seq in sequences:
