@@ -215,7 +215,8 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     not touched; the object gets a Child Of constraint so it follows the root. ``model``
     ``"AUTO"``: the bundled model whose decoded rest pose reproduces the mesh best
     (``models.rank_models``; every score is kept on the root, ``root["canor_model_scores"]``).
-    -> the root"""
+    The rig's fit to the mesh is kept as ``root["canor_fit"]`` (``models.fit_score``; below
+    ``models.POOR_FIT`` no model reads the mesh, e.g. a flat plane). -> the root"""
     from canor_core import CanorError
 
     verts, tris = mesh_arrays(obj)
@@ -238,6 +239,7 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
             model = scores[0][0]
         rigger = models.get_rigger(_model_path(model))
         rig = rigger.rig((verts, tris), seed=seed)
+        fit = scores[0][1] if scores is not None else models.rest_fit(verts, tris, rigger, rig, seed=seed)
     except CanorError as exc:
         raise RigError(str(exc)) from None
     collection = collection or (obj.users_collection[0] if obj.users_collection else bpy.context.scene.collection)
@@ -252,6 +254,7 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     p.rig_json = json.dumps(rig.to_dict())
     if scores is not None:
         root["canor_model_scores"] = json.dumps([[name, round(score, 4)] for name, score in scores])
+    root["canor_fit"] = round(float(fit), 4)
 
     rest = rig.rest_pose()
     radii = rig.radii()

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import bpy
 
-from . import api
+from . import api, models
 
 
 class _Parser(argparse.ArgumentParser):
@@ -173,6 +173,9 @@ def repose(argv: list[str]) -> Path:
     _drop_armature(obj)
     scene = bpy.context.scene
     root = api.rig_object(obj, args.model, seed=args.seed)
+    warning = models.poor_fit_warning(root.get("canor_fit", 1.0))
+    if warning:
+        print(f"[canor] {obj.name}: warning: {warning}")
     poses = api.read_poses(args.poses, root)  # ... and one made for another model or mesh here
     frames = sorted(f for f, _ in poses)
     mode = "KEEP" if args.mode == "keep" else "REMESH"

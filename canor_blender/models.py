@@ -32,12 +32,40 @@ def get_rigger(ref: str):
 AUTO = "AUTO"  # the model setting that picks the bundled model reproducing the mesh best
 
 
+# Below this fit no bundled model reads the mesh. Measured with rank_models at commit 7b23b5f: a
+# flat plane's best score is 0.06 and a sheet-thin box's 0.02; the bundled samples score 0.33
+# (laptop) to 0.81 with their own model; monsters, a kind none trained on, score 0.48 and more
+# with Auto's pick (benchmarks/unseen_categories.py).
+POOR_FIT = 0.15
+
+
+def poor_fit_warning(fit: float) -> str | None:
+    """What to tell the user about a rig's fit (``fit_score``), or None when it is fine."""
+    if fit >= POOR_FIT:
+        return None
+    return (f"the model does not reproduce this mesh (fit {fit:.2f} of 1; solid meshes fit 0.3 or more): CANOR "
+            "reads a closed surface's inside, and a flat or open mesh has none, so the blobs and the bake may "
+            "not follow it")
+
+
+def fit_score(rigger, rig, points, inside) -> float:
+    """A rig's fit to its mesh: the rest reconstruction (the IoU of the decoded rest pose
+    against the mesh's own inside/outside at ``points``) times the blob cover
+    (``Rigger.blob_cover``: do the blobs tile the mesh there). 1 is a perfect fit."""
+    return rigger.rest_iou(rig, points, inside) * rigger.blob_cover(rig, points, inside)
+
+
+def rest_fit(vertices, faces, rigger, rig, seed: int = 0) -> float:
+    """``fit_score`` of a rig made of the mesh (vertices, faces), at the points ``rank_models`` uses."""
+    from canor_core.inference import rest_fit_points
+
+    return fit_score(rigger, rig, *rest_fit_points(vertices, faces, seed=seed))
+
+
 def rank_models(vertices, faces, names: list[str] | None = None, seed: int = 0) -> list[tuple[str, float]]:
-    """Every bundled model's fit to a mesh, best first: its rest reconstruction (the IoU of the
-    decoded rest pose against the mesh's own inside/outside at 8,192 points of the padded
-    bounding box) times its blob cover (``Rigger.blob_cover``: do the blobs, the rig the
-    animator gets, tile the mesh at those points). The inside test is computed once; each
-    model costs one rig and one decode.
+    """Every bundled model's fit to a mesh (``fit_score``), best first, at 8,192 points of the
+    padded bounding box. The inside test is computed once; each model costs one rig and one
+    decode.
 
     The cover factor is what tells categories apart once a decoder reads local geometry well
     (``point_normals``): such a decoder reconstructs shapes of other categories at rest nearly
@@ -48,6 +76,5 @@ def rank_models(vertices, faces, names: list[str] | None = None, seed: int = 0) 
     scores = []
     for name in names if names is not None else bundled_names():
         rigger = get_rigger(name)
-        rig = rigger.rig((vertices, faces), seed=seed)
-        scores.append((name, rigger.rest_iou(rig, points, inside) * rigger.blob_cover(rig, points, inside)))
+        scores.append((name, fit_score(rigger, rigger.rig((vertices, faces), seed=seed), points, inside)))
     return sorted(scores, key=lambda item: -item[1])

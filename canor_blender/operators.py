@@ -10,7 +10,7 @@ import bpy
 from bpy.props import EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from . import api, preview, skeleton
+from . import api, models, preview, skeleton
 
 
 def _fail(op, exc: Exception) -> set[str]:
@@ -56,8 +56,12 @@ class CANOR_OT_rig(bpy.types.Operator):
         except Exception as exc:  # noqa: BLE001 - reported to the user, nothing was created
             return _fail(self, exc)
         picked = f" (Auto picked '{root.canor.model}': best rest fit)" if "canor_model_scores" in root else ""
-        self.report({"INFO"}, f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs"
-                              f"{picked}")
+        done = f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs{picked}"
+        warning = models.poor_fit_warning(root.get("canor_fit", 1.0))
+        if warning:
+            self.report({"WARNING"}, f"{done}, but {warning}")
+        else:
+            self.report({"INFO"}, done)
         return {"FINISHED"}
 
 

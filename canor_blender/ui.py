@@ -4,7 +4,7 @@ import json
 
 import bpy
 
-from . import api, skeleton
+from . import api, models, skeleton
 
 
 class CANOR_PT_main(bpy.types.Panel):
@@ -23,7 +23,9 @@ class CANOR_PT_main(bpy.types.Panel):
             layout.operator("canor.rig", icon="OUTLINER_OB_EMPTY")
             return
         layout.label(text=f"Rig of {root.canor.source.name if root.canor.source else '(missing mesh)'}")
-        layout.label(text=f"Model: {root.canor.model}")
+        fit = root.get("canor_fit")
+        layout.label(text=f"Model: {root.canor.model}" + (f" (fit {fit:.2f})" if fit is not None else ""),
+                     icon="ERROR" if fit is not None and fit < models.POOR_FIT else "NONE")
         scores = root.get("canor_model_scores")
         if scores:
             col = layout.column(align=True)

@@ -619,3 +619,40 @@ def test_auto_rigs_each_bundled_sample_with_its_own_model(tmp_path):
         scores = json.loads(root["canor_model_scores"])
         assert root.canor.model == name == scores[0][0], scores
         assert sorted(n for n, _ in scores) == sorted(names) and all(0 <= s <= 1 for _, s in scores)
+
+
+def test_rig_warns_when_the_model_does_not_reproduce_the_mesh(capfd, tmp_path):
+    """A flat plane has no inside: Rig still builds the rig, but warns with its fit, which it
+    keeps on the root, and so does the batch command; the bundled animal sample, a solid mesh,
+    rigs without a warning."""
+    import trimesh
+
+    from canor_blender import models
+    from canor_core import bundled_models
+
+    if "animals" not in bundled_models():
+        pytest.skip("needs the bundled animals model")
+    sample = trimesh.load(bundled_models()["animals"].with_suffix(".sample.ply"), process=False)
+    grid = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]]).subdivide_loop(4)
+    for name, mesh, poor in (("plane", grid, True), ("animal", sample, False)):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        obj = api.new_mesh_object(bpy.context.scene.collection, name, mesh.vertices, mesh.faces)
+        bpy.context.view_layer.objects.active = obj
+        capfd.readouterr()
+        assert bpy.ops.canor.rig(model="animals") == {"FINISHED"}
+        out = capfd.readouterr().out
+        fit = api.rig_of(obj)["canor_fit"]
+        assert (fit < models.POOR_FIT) == poor, fit
+        assert ("does not reproduce this mesh" in out) == poor, out
+        assert f"fit {fit:.2f} of 1" in out if poor else f"rigged '{name}'" in out
+        if poor:  # the batch command says it too, and still re-poses the plane
+            sc = bpy.context.scene
+            sc.frame_start = 1
+            api.remove_rig(api.rig_of(obj))
+            _, poses = exported_poses(sc, obj, "animals", tmp_path / "plane_poses.json")
+            mesh.export(tmp_path / "plane.ply")
+            capfd.readouterr()
+            args = ["--mesh", str(tmp_path / "plane.ply"), "--model", "animals", "--poses", str(poses),
+                    "--out", str(tmp_path / "out")]
+            assert canor_blender.cli.main(args) == 0
+            assert "plane: warning: the model does not reproduce this mesh" in capfd.readouterr().out
