@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
             totals.setdefault(p, []).append(row)
             print(f"| {name} | {p} | {row[0]:.3f} | {row[1]:.3f} | {row[2]} | {row[3]:.3f} | {row[4]:.3f} |")
         print(f"| {name} | (attention spread: {spread:.0f} of {rigger.cfg.n_points} points a token) | | | | | |")
-    print("\n| part (mean of identities) | samples (area) | samples (space) | blobs | reach to a centre | half thickness |")
+    print("\n| part (mean of identities) | samples (area) | samples (space) | blobs | reach to a centre "
+          "| half thickness |")
     print("|---|---|---|---|---|---|")
     for p, rows in totals.items():
         r = np.nanmean(np.array(rows, float), 0)
