@@ -301,6 +301,11 @@ def _follow_constraints(obj: bpy.types.Object, root: bpy.types.Object | None = N
     return ours if root is None else [c for c in ours if c.target in (root, None)]
 
 
+def follow_constraint(obj: bpy.types.Object, root: bpy.types.Object):
+    """The Child Of constraint by which ``obj`` follows the rig ``root`` (None if it has none)."""
+    return next(iter(_follow_constraints(obj, root)), None)
+
+
 def reset_pose(root: bpy.types.Object) -> None:
     """Every blob empty back to its encoded rest transform (keyframes are left alone)."""
     for b in blobs_of(root):

@@ -118,7 +118,7 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
     radii = np.exp(np.log(rig.radii()).mean(1))
 
     # Everything below only creates; the mesh's constraint and cache are switched off last.
-    follow = next((c for c in source.constraints if c.name == api.FOLLOW_CONSTRAINT), None)
+    follow = api.follow_constraint(source, root)
     cache_mod = source.modifiers.get(api.CACHE_MODIFIER)
     restore = {"follow": None if follow is None else follow.enabled,
                "cache": None if cache_mod is None else [cache_mod.show_viewport, cache_mod.show_render]}
@@ -258,7 +258,7 @@ def remove_armature(root: bpy.types.Object) -> None:
     if source is not None:
         groups = restore.get("groups") or ([b.name for b in obj.data.bones] if obj is not None else [])
         _undo_skin(source, groups)
-        follow = next((c for c in source.constraints if c.name == api.FOLLOW_CONSTRAINT), None)
+        follow = api.follow_constraint(source, root)
         if follow is not None and restore.get("follow") is not None:
             follow.enabled = bool(restore["follow"])
         cache_mod = source.modifiers.get(api.CACHE_MODIFIER)
