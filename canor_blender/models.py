@@ -32,10 +32,10 @@ def get_rigger(ref: str):
 AUTO = "AUTO"  # the model setting that picks the bundled model reproducing the mesh best
 
 
-# Below this fit no bundled model reads the mesh. Measured with rank_models at commit 7b23b5f: a
-# flat plane's best score is 0.06 and a sheet-thin box's 0.02; the bundled samples score 0.33
-# (laptop) to 0.81 with their own model; 15 monsters, kinds none trained on, 0.35 to 0.71 with
-# Auto's pick (benchmarks/unseen_categories.py; docs/experiments/2026-12-17-unseen-categories.md).
+# Below this fit no bundled model reads the mesh. A flat plane's best score is 0.05 and a
+# sheet-thin box's 0.02; the bundled samples score 0.33 (laptop) to 0.81 with their own model
+# (benchmarks/rest_fits.py); 15 monsters, kinds none trained on, 0.35 to 0.71 with Auto's pick
+# (benchmarks/unseen_categories.py; docs/experiments/2026-12-17-unseen-categories.md).
 POOR_FIT = 0.15
 
 
