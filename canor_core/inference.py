@@ -65,6 +65,14 @@ FIELD_DRAWS = 4
 # the field at every frame, so each draw costs the bake a decode and its Newton steps (4 draws:
 # 3.8 x the time of one a frame), for 0.0003 (quadruped) to 0.0007 (animals) IoU.
 TRACK_DRAWS = 1
+# Coarse-to-fine meshing of a decoded shape assumes its logits change by at most MESH_SLOPE per
+# normalized unit near the level, so that it also refines the cells whose corners are close
+# enough to the level for a thin part to pass between them (``meshing.coarse_to_fine_lattice``).
+# Refining on sign changes alone, the 128³ default (from a 32³ lattice, cells of 0.047) dropped
+# 2.8 % of the unseen Stag's surface cells, legs and antlers, and its decoded CD-L1 on Stag/Idle
+# went from 0.0077 (dense) to 0.0122. 16 missed none on any bundled model, 32 keeps a margin
+# at 1.4 x the queries of sign changes alone, 7 % of the dense lattice's (benchmarks/meshing.py).
+MESH_SLOPE = 32.0
 # With a reach (normalized units), a pose read from a shape (``Rigger.pose_of``) turns each blob
 # by the rotation that carries the centres around it (a Gaussian of that reach) onto where they
 # were read (``deform.centre_turns``), not by the network's rotation head: on a body lying on its
@@ -615,7 +623,7 @@ class Rigger:
         ``draws``: as for ``decode``.
         """
         mesh, _ = extract_mesh(self.field(self.decode(rig, pose, draws)), resolution, bound or self.cfg.half_extent,
-                               method)
+                               method, lipschitz=MESH_SLOPE)
         mesh.vertices = rig.normalization.to_object(mesh.vertices)
         return mesh
 

@@ -4,7 +4,11 @@ Coarse-to-fine: evaluate a coarse lattice, then at each finer level evaluate onl
 points of cells whose corners disagree about inside/outside (dilated by one cell); every
 other point takes the trilinear interpolation of the level above. Every cell with a sign
 change at the final level then has exact corner values, so marching cubes returns the
-same mesh as a dense evaluation, for a fraction of the queries.
+same mesh as a dense evaluation, for a fraction of the queries, provided the coarse lattice
+sees every part: a part thinner than a coarse cell can fall between its samples and is lost,
+unless a bound on the field's slope (``lipschitz``) also refines the cells whose corners lie
+close enough to the level for the surface to pass between them. The decoder's logits get the
+bound ``canor_core.inference.MESH_SLOPE``, measured by ``benchmarks/meshing.py``.
 """
 
 from __future__ import annotations
@@ -137,10 +141,11 @@ def lattice_to_mesh(lattice: LatticeResult) -> trimesh.Trimesh:
 
 
 def extract_mesh(field: Field, res: int = 128, bound: float = 1.0, method: str = "coarse_to_fine",
-                 chunk: int = 65536) -> tuple[trimesh.Trimesh, int]:
-    """Mesh of a field's 0.5 level over [-bound, bound]³; returns (mesh, queries made)."""
+                 chunk: int = 65536, lipschitz: float | None = None) -> tuple[trimesh.Trimesh, int]:
+    """Mesh of a field's 0.5 level over [-bound, bound]³; returns (mesh, queries made).
+    ``lipschitz``: as for ``coarse_to_fine_lattice`` (ignored by the dense method)."""
     if method == "coarse_to_fine":
-        lattice = coarse_to_fine_lattice(field, res, bound, chunk=chunk)
+        lattice = coarse_to_fine_lattice(field, res, bound, chunk=chunk, lipschitz=lipschitz)
     elif method == "dense":
         lattice = dense_lattice(field, res, bound, chunk)
     else:

@@ -1,0 +1,95 @@
+"""Which slope bound coarse-to-fine meshing needs to find every part a model decodes.
+
+    python benchmarks/meshing.py animals --clips Stag/Walk
+    python benchmarks/meshing.py characters quadruped fish laptop --draws 1
+
+Coarse-to-fine meshing (``canor_core.meshing``) refines the cells whose corners disagree about
+inside/outside; a part thinner than a coarse cell (a leg, an antler, a forearm: the 128³ default
+starts from 32³, cells of 0.047 normalized units) can fall between the coarse samples and is lost.
+With a bound on the logits' slope (``lipschitz``, logits per normalized unit) a cell is also
+refined when a corner is close enough to the level for the surface to pass between the corners.
+
+Per model, one decoded shape (the last target of the first test clip of its card, or of
+``--clips``, posed as the card's evaluation poses it) is evaluated on the dense lattice once; every
+variant is then run against that lattice (the same points, looked up), so the counts are exact:
+the queries it makes (share of the dense lattice's) and the cells the surface crosses on the dense
+lattice that it misses (their corners are not all exact, so marching cubes misplaces or drops the
+surface there). ``canor_core.inference.MESH_SLOPE`` is the bound the add-on and the cards use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from canor_core import Rigger  # noqa: E402
+from canor_core.inference import MESH_SLOPE  # noqa: E402
+from canor_core.meshing import LEVEL, coarse_to_fine_lattice, dense_lattice  # noqa: E402
+from training.evaluate import card_test_clips, target_frames  # noqa: E402
+
+
+def crossing_cells(values: np.ndarray) -> np.ndarray:
+    """Cells whose corners disagree about inside/outside. Shapes: (R+1)³ -> (R)³ bool"""
+    inside = torch.from_numpy(values > LEVEL).float()[None, None]
+    any_in = F.max_pool3d(inside, 2, stride=1)
+    all_in = -F.max_pool3d(-inside, 2, stride=1)
+    return (any_in != all_in)[0, 0].numpy()
+
+
+def lookup_field(values: np.ndarray, bound: float):
+    """The dense lattice as a field on its own points (the points coarse-to-fine asks for)."""
+    res = values.shape[0] - 1
+    table = torch.from_numpy(values)
+
+    def field(p: torch.Tensor) -> torch.Tensor:
+        i = torch.round((p + bound) / (2 * bound) * res).long()
+        return table[i[:, 0], i[:, 1], i[:, 2]]
+    return field
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("models", nargs="+", help="bundled model names or checkpoint files")
+    parser.add_argument("--clips", nargs="*", help="test clips to take the shape from (name contains)")
+    parser.add_argument("--resolution", type=int, default=128)
+    parser.add_argument("--slopes", type=float, nargs="+", default=[8.0, 16.0, MESH_SLOPE, 48.0])
+    parser.add_argument("--draws", type=int, default=None, help="field draws (default: the Rigger's)")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"resolution {args.resolution}; MESH_SLOPE = {MESH_SLOPE:g}")
+    for model in args.models:
+        rigger = Rigger.load(model)
+        sequences, max_targets = card_test_clips(model, rigger, clips=args.clips, limit=None if args.clips else 1)
+        if not sequences:
+            sys.exit(f"no test clip of {model} matches {args.clips}")
+        seq = sequences[0]
+        target = target_frames(len(seq.frames), max_targets)[-1]
+        rig = rigger.rig(seq.frames[0].mesh, seed=0)
+        pose = rigger.pose_of(seq.frames[target].mesh, rig, seed=0)
+        bound = rigger.cfg.half_extent
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            dense = dense_lattice(rigger.field(rigger.decode(rig, pose, args.draws)), args.resolution, bound)
+        truth = crossing_cells(dense.values)
+        print(f"\n{model} {seq.name} frame {target}: {truth.sum()} surface cells, logits "
+              f"{dense.values.min():.1f} .. {dense.values.max():.1f} (dense lattice {time.perf_counter() - t0:.0f} s)")
+        field = lookup_field(dense.values, bound)
+        for slope in [None, *args.slopes]:
+            lattice = coarse_to_fine_lattice(field, args.resolution, bound, lipschitz=slope)
+            missed = int((truth & ~crossing_cells(lattice.values)).sum())
+            name = "sign change only" if slope is None else f"slope {slope:g}"
+            print(f"  {name:>17}: {lattice.n_queries / dense.n_queries:6.1%} of the dense queries, "
+                  f"{missed:5d} surface cells missed ({missed / max(int(truth.sum()), 1):.2%})")
+
+
+if __name__ == "__main__":
+    main()
