@@ -16,6 +16,7 @@ import resource
 import statistics
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import CanorConfig, CanorModel, Rigger  # noqa: E402
+from canor_core.inference import MESH_SLOPE  # noqa: E402
 from canor_core.meshing import coarse_to_fine_lattice, dense_lattice, lattice_to_mesh  # noqa: E402
 from training.toy import fit_toy, toy_rest  # noqa: E402
 
@@ -88,10 +90,11 @@ def main(argv=None) -> int:
     print("| resolution | method | occupancy queries | decode + mesh (s) | peak RSS (MB) |")
     print("|---|---|---|---|---|")
     results = {}
+    methods = {"coarse_to_fine": partial(coarse_to_fine_lattice, lipschitz=MESH_SLOPE),  # Rigger.repose
+               "coarse_to_fine, sign changes only": coarse_to_fine_lattice, "dense": dense_lattice}
     for res in (64, 128):
-        for method in ("coarse_to_fine", "dense"):
-            lattice_fn = coarse_to_fine_lattice if method == "coarse_to_fine" else dense_lattice
-            repeats = args.repeats if method == "coarse_to_fine" or res == 64 else 1
+        for method, lattice_fn in methods.items():
+            repeats = args.repeats if method != "dense" or res == 64 else 1
 
             def run(lattice_fn=lattice_fn, res=res):
                 with torch.no_grad():
@@ -103,15 +106,19 @@ def main(argv=None) -> int:
             print(f"| {res}³ | {method} | {lattice.n_queries:,} | {seconds:.3f} | {peak_rss_mb():.0f} |")
     print()
     for res in (64, 128):
-        (t_c, lat_c, mesh_c), (t_d, lat_d, mesh_d) = results[res, "coarse_to_fine"], results[res, "dense"]
-        a, b = lat_c.values > 0, lat_d.values > 0
-        iou = (a & b).sum() / max((a | b).sum(), 1)
-        same = mesh_c.vertices.shape == mesh_d.vertices.shape and np.array_equal(mesh_c.faces, mesh_d.faces)
-        detail = (f"identical faces, max vertex difference {np.abs(mesh_c.vertices - mesh_d.vertices).max():.1e}"
-                  if same else f"{int((a != b).sum())} of {a.size:,} lattice points on the other side")
-        print(f"{res}³: coarse-to-fine makes {lat_d.n_queries / lat_c.n_queries:.1f}x fewer queries and runs "
-              f"{t_d / t_c:.1f}x faster than dense; inside/outside IoU vs dense {iou:.4f}; {detail}; "
-              f"{len(mesh_c.faces):,} faces")
+        t_d, lat_d, mesh_d = results[res, "dense"]
+        for method in methods:
+            if method == "dense":
+                continue
+            t_c, lat_c, mesh_c = results[res, method]
+            a, b = lat_c.values > 0, lat_d.values > 0
+            iou = (a & b).sum() / max((a | b).sum(), 1)
+            same = mesh_c.vertices.shape == mesh_d.vertices.shape and np.array_equal(mesh_c.faces, mesh_d.faces)
+            detail = (f"identical faces, max vertex difference {np.abs(mesh_c.vertices - mesh_d.vertices).max():.1e}"
+                      if same else f"{int((a != b).sum())} of {a.size:,} lattice points on the other side")
+            print(f"{res}³ {method}: {lat_d.n_queries / lat_c.n_queries:.1f}x fewer queries and "
+                  f"{t_d / t_c:.1f}x faster than dense; inside/outside IoU vs dense {iou:.4f}; {detail}; "
+                  f"{len(mesh_c.faces):,} faces")
     return 0
 
 

@@ -70,8 +70,10 @@ TRACK_DRAWS = 1
 # enough to the level for a thin part to pass between them (``meshing.coarse_to_fine_lattice``).
 # Refining on sign changes alone, the 128³ default (from a 32³ lattice, cells of 0.047) dropped
 # 2.8 % of the unseen Stag's surface cells, legs and antlers, and its decoded CD-L1 on Stag/Idle
-# went from 0.0077 (dense) to 0.0122. 16 missed none on any bundled model, 32 keeps a margin
-# at 1.4 x the queries of sign changes alone, 7 % of the dense lattice's (benchmarks/meshing.py).
+# went from 0.0077 (dense) to 0.0122. At 128³, 16 missed no cell of one decoded target of each
+# bundled model, but at 64³ (from 16³) it still dropped some of the Stag's; 32 missed none at
+# either, at 1.4 x the queries of sign changes alone, 7 % of the dense lattice's, at 128³
+# (benchmarks/meshing.py; tests/test_bundled_models.py holds the 64³ Stag to the dense mesh).
 MESH_SLOPE = 32.0
 # With a reach (normalized units), a pose read from a shape (``Rigger.pose_of``) turns each blob
 # by the rotation that carries the centres around it (a Gaussian of that reach) onto where they
