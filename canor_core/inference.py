@@ -617,15 +617,18 @@ class Rigger:
 
     @torch.no_grad()
     def repose(self, rig: Rig, pose: Pose | None = None, resolution: int = 128,
-               method: str = "coarse_to_fine", bound: float | None = None, draws: int | None = None) -> trimesh.Trimesh:
+               method: str = "coarse_to_fine", bound: float | None = None, draws: int | None = None,
+               slope: float | None = MESH_SLOPE) -> trimesh.Trimesh:
         """The rig's shape in a new pose, as a marching-cubes mesh in object space.
 
         ``bound`` (normalized units, default the decoder's half-extent) is the half-side of
         the meshed cube. An empty mesh means the decoder saw no surface in that pose.
-        ``draws``: as for ``decode``.
+        ``draws``: as for ``decode``. ``slope``: the logits' slope bound coarse-to-fine meshing
+        assumes (see ``MESH_SLOPE``); None: refine where coarse samples disagree only (faster,
+        but a part thinner than a coarse cell can be lost).
         """
         mesh, _ = extract_mesh(self.field(self.decode(rig, pose, draws)), resolution, bound or self.cfg.half_extent,
-                               method, lipschitz=MESH_SLOPE)
+                               method, lipschitz=slope)
         mesh.vertices = rig.normalization.to_object(mesh.vertices)
         return mesh
 

@@ -105,16 +105,13 @@ def test_scaling_a_blob_grows_its_part_and_keeps_the_rest_of_the_shape():
     assert min(far_iou) > 0.95, far_iou  # and nothing else breaks
 
 
-def test_decoded_mesh_keeps_the_parts_thinner_than_a_coarse_cell(monkeypatch):
+def test_decoded_mesh_keeps_the_parts_thinner_than_a_coarse_cell():
     """Coarse-to-fine meshing of a decoded shape (``Rigger.repose``) gives the mesh of the dense
     lattice on the unseen Stag, whose legs and antlers are thinner than a coarse cell (64³ from
     16³, cells of 0.094); refining only where coarse samples disagree loses parts of them."""
-    import canor_core.inference as inference
-
     rigger = canor_core.load("animals", field_draws=1)
     rig = rigger.rig(trimesh.load(MODELS_DIR / "animals.sample.ply", process=False))
     dense = rigger.repose(rig, resolution=64, method="dense")
     fine = rigger.repose(rig, resolution=64)
     assert np.array_equal(fine.faces, dense.faces) and np.array_equal(fine.vertices, dense.vertices)
-    monkeypatch.setattr(inference, "MESH_SLOPE", None)  # sign changes alone
-    assert len(rigger.repose(rig, resolution=64).faces) < 0.99 * len(dense.faces)
+    assert len(rigger.repose(rig, resolution=64, slope=None).faces) < 0.99 * len(dense.faces)  # sign changes
