@@ -15,6 +15,10 @@ variant is then run against that lattice (the same points, looked up), so the co
 the queries it makes (share of the dense lattice's) and the cells the surface crosses on the dense
 lattice that it misses (their corners are not all exact, so marching cubes misplaces or drops the
 surface there). ``canor_core.inference.MESH_SLOPE`` is the bound the add-on and the cards use.
+
+``--preview``: instead, the live preview's cost: ``Rigger.repose`` of each model's bundled sample
+at rest, at the preview's resolution and draws, with sign changes only and with ``MESH_SLOPE``
+(median seconds of ``--repeats`` alternating runs; compare the ratio, not the absolute times).
 """
 
 from __future__ import annotations
@@ -55,6 +59,34 @@ def lookup_field(values: np.ndarray, bound: float):
     return field
 
 
+# The add-on's live preview: ``preview_resolution``'s default (canor_blender/props.py) and
+# ``canor_blender.preview.PREVIEW_DRAWS`` (not imported: the add-on needs bpy).
+PREVIEW_RESOLUTION, PREVIEW_DRAWS = 48, 1
+
+
+def time_preview(models: list[str], repeats: int) -> None:
+    """The live preview's decode + mesh of each model's sample, without and with the slope bound."""
+    import statistics
+
+    import trimesh
+
+    from canor_core.inference import MODELS_DIR
+
+    print(f"preview: {PREVIEW_RESOLUTION}³, {PREVIEW_DRAWS} draw(s), {torch.get_num_threads()} thread(s)")
+    for model in models:
+        rigger = Rigger.load(model)
+        rig = rigger.rig(trimesh.load(MODELS_DIR / f"{model}.sample.ply", process=False))
+        times: dict[float | None, list[float]] = {None: [], MESH_SLOPE: []}
+        for _ in range(repeats):
+            for slope in times:
+                t0 = time.perf_counter()
+                rigger.repose(rig, resolution=PREVIEW_RESOLUTION, draws=PREVIEW_DRAWS, slope=slope)
+                times[slope].append(time.perf_counter() - t0)
+        plain, bounded = (statistics.median(times[k]) for k in (None, MESH_SLOPE))
+        print(f"  {model}: sign changes only {plain:.3f} s, slope {MESH_SLOPE:g} {bounded:.3f} s "
+              f"({bounded / plain:.2f} x)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("models", nargs="+", help="bundled model names or checkpoint files")
@@ -63,8 +95,13 @@ def main() -> None:
     parser.add_argument("--slopes", type=float, nargs="+", default=[8.0, 16.0, MESH_SLOPE, 48.0])
     parser.add_argument("--draws", type=int, default=None, help="field draws (default: the Rigger's)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--preview", action="store_true", help="time the live preview instead")
+    parser.add_argument("--repeats", type=int, default=4)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.preview:
+        time_preview(args.models, args.repeats)
+        return
     print(f"resolution {args.resolution}; MESH_SLOPE = {MESH_SLOPE:g}")
     for model in args.models:
         rigger = Rigger.load(model)
