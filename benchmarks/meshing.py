@@ -30,22 +30,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
 from canor_core.inference import MESH_SLOPE  # noqa: E402
-from canor_core.meshing import LEVEL, coarse_to_fine_lattice, dense_lattice  # noqa: E402
+from canor_core.meshing import coarse_to_fine_lattice, crossing_cells, dense_lattice  # noqa: E402
 from training.evaluate import card_test_clips, target_frames  # noqa: E402
-
-
-def crossing_cells(values: np.ndarray) -> np.ndarray:
-    """Cells whose corners disagree about inside/outside. Shapes: (R+1)³ -> (R)³ bool"""
-    inside = torch.from_numpy(values > LEVEL).float()[None, None]
-    any_in = F.max_pool3d(inside, 2, stride=1)
-    all_in = -F.max_pool3d(-inside, 2, stride=1)
-    return (any_in != all_in)[0, 0].numpy()
 
 
 def lookup_field(values: np.ndarray, bound: float):
@@ -59,17 +50,14 @@ def lookup_field(values: np.ndarray, bound: float):
     return field
 
 
-# The add-on's live preview: ``preview_resolution``'s default (canor_blender/props.py) and
-# ``canor_blender.preview.PREVIEW_DRAWS`` (not imported: the add-on needs bpy).
-PREVIEW_RESOLUTION, PREVIEW_DRAWS = 48, 1
-
-
 def time_preview(models: list[str], repeats: int) -> None:
     """The live preview's decode + mesh of each model's sample, without and with the slope bound."""
     import statistics
 
     import trimesh
 
+    from canor_blender.preview import PREVIEW_DRAWS  # the add-on's live preview (imports bpy)
+    from canor_blender.props import PREVIEW_RESOLUTION
     from canor_core.inference import MODELS_DIR
 
     print(f"preview: {PREVIEW_RESOLUTION}³, {PREVIEW_DRAWS} draw(s), {torch.get_num_threads()} thread(s)")
@@ -116,13 +104,13 @@ def main() -> None:
         t0 = time.perf_counter()
         with torch.no_grad():
             dense = dense_lattice(rigger.field(rigger.decode(rig, pose, args.draws)), args.resolution, bound)
-        truth = crossing_cells(dense.values)
+        truth = crossing_cells(torch.from_numpy(dense.values)).numpy()
         print(f"\n{model} {seq.name} frame {target}: {truth.sum()} surface cells, logits "
               f"{dense.values.min():.1f} .. {dense.values.max():.1f} (dense lattice {time.perf_counter() - t0:.0f} s)")
         field = lookup_field(dense.values, bound)
         for slope in [None, *args.slopes]:
             lattice = coarse_to_fine_lattice(field, args.resolution, bound, lipschitz=slope)
-            missed = int((truth & ~crossing_cells(lattice.values)).sum())
+            missed = int((truth & ~crossing_cells(torch.from_numpy(lattice.values)).numpy()).sum())
             name = "sign change only" if slope is None else f"slope {slope:g}"
             print(f"  {name:>17}: {lattice.n_queries / dense.n_queries:6.1%} of the dense queries, "
                   f"{missed:5d} surface cells missed ({missed / max(int(truth.sum()), 1):.2%})")

@@ -8,6 +8,8 @@ from bpy.props import BoolProperty, EnumProperty, FloatVectorProperty, IntProper
 
 from . import models
 
+PREVIEW_RESOLUTION = 48  # the live preview's default marching-cubes resolution
+
 ROLES = [("NONE", "None", ""), ("ROOT", "Rig root", "the root empty of a CANOR rig"),
          ("BLOB", "Blob", "one blob of a CANOR rig"), ("REMESH", "Neural remesh", "a rig's decoded mesh"),
          ("PREVIEW", "Preview", "a rig's live preview mesh"),
@@ -57,7 +59,7 @@ class CanorScene(bpy.types.PropertyGroup):
                             description="marching-cubes resolution of a neural remesh")
     preview: BoolProperty(name="Live preview", default=False,
                           description="re-decode a low-resolution preview when the frame or an empty changes")
-    preview_resolution: IntProperty(name="Preview resolution", default=48, min=16, max=128)
+    preview_resolution: IntProperty(name="Preview resolution", default=PREVIEW_RESOLUTION, min=16, max=128)
     progress: IntProperty(name="Progress", subtype="PERCENTAGE", min=0, max=100)
     busy: BoolProperty(default=False)
 

@@ -68,6 +68,15 @@ def dense_lattice(field: Field, res: int, bound: float, chunk: int = 65536) -> L
     return LatticeResult(values.numpy(), bound, pts.shape[0])
 
 
+def crossing_cells(values: torch.Tensor) -> torch.Tensor:
+    """The cells of a lattice whose corners disagree about inside/outside (the surface passes
+    through them). Shapes: logits (r+1, r+1, r+1) -> (r, r, r) bool"""
+    inside = (values > LEVEL).float()[None, None]
+    any_in = F.max_pool3d(inside, 2, stride=1)
+    all_in = -F.max_pool3d(-inside, 2, stride=1)
+    return (any_in != all_in)[0, 0]
+
+
 def _default_coarse(res: int) -> int:
     r = res
     while r % 2 == 0 and r // 2 >= 8 and r > res // 4:
@@ -95,10 +104,7 @@ def coarse_to_fine_lattice(field: Field, res: int, bound: float, coarse_res: int
     exact = torch.ones_like(values, dtype=torch.bool)
     n_queries = dense.n_queries
     while r < res:
-        inside = (values > LEVEL).float()[None, None]  # (1, 1, r+1, r+1, r+1)
-        any_in = F.max_pool3d(inside, 2, stride=1)  # (1, 1, r, r, r) per cell
-        all_in = -F.max_pool3d(-inside, 2, stride=1)
-        crossing = any_in != all_in  # cells the surface passes through
+        crossing = crossing_cells(values)[None, None]  # (1, 1, r, r, r): cells the surface passes through
         if lipschitz is not None:  # cells the surface may pass through between their corners
             closest = -F.max_pool3d(-(values - LEVEL).abs()[None, None], 2, stride=1)
             crossing |= closest < lipschitz * math.sqrt(3) * (2.0 * bound / r)
