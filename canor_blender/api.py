@@ -643,15 +643,25 @@ def _attach_remesh(root: bpy.types.Object, path: Path) -> bpy.types.Object:
         mod = next(m for m in existing.modifiers if m.type == "MESH_SEQUENCE_CACHE")
         mod.cache_file.filepath = _blend_path(path)
         return existing
-    before = set(bpy.data.objects)
+    before, caches_before = set(bpy.data.objects), set(bpy.data.cache_files)
     bpy.ops.wm.alembic_import(filepath=str(path), as_background_job=False)
     new = [o for o in bpy.data.objects if o not in before]
-    if len(new) != 1:
-        raise RigError(f"importing {path} made {len(new)} objects, expected 1")
+    caches = [c for c in bpy.data.cache_files if c not in caches_before]
+    if len(new) != 1 or len(caches) != 1:
+        for o in new:
+            bpy.data.objects.remove(o)
+        raise RigError(f"importing {path} made {len(new)} objects and {len(caches)} cache files, expected 1 each")
     obj = new[0]
     mod = next((m for m in obj.modifiers if m.type == "MESH_SEQUENCE_CACHE"), None)
     if mod is None:
-        raise RigError(f"{path} imported as a static mesh: Blender's Alembic exporter dropped the animation")
+        # Nothing moved over the range: the file holds one sample and imports as a static mesh.
+        # It plays through the modifier all the same, so a later bake of a moving range updates it.
+        if len(caches[0].object_paths) != 1:
+            bpy.data.objects.remove(obj)
+            raise RigError(f"{path} holds {len(caches[0].object_paths)} objects, expected 1")
+        mod = obj.modifiers.new("MeshSequenceCache", "MESH_SEQUENCE_CACHE")
+        mod.cache_file = caches[0]
+        mod.object_path = caches[0].object_paths[0].path
     obj.name = remesh_name(root.canor.source.name)
     obj.data.name = obj.name
     mod.cache_file.filepath = _blend_path(path)

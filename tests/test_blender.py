@@ -285,6 +285,32 @@ def test_neural_remesh_bake_plays_an_alembic_cache(scene, checkpoint, tmp_path):
     assert min(counts) > 100 and counts[0] != counts[1]
 
 
+def test_a_remesh_bake_of_a_still_range_plays_and_a_later_bake_updates_it(scene, checkpoint, tmp_path):
+    """Nothing keyframed: every frame decodes the same mesh, which Alembic stores as one sample
+    (a static mesh on import); the remesh still plays the file, and baking motion later updates it."""
+    sc, obj = scene
+    root = api.rig_object(obj, checkpoint)
+    api.bake(sc, root, mode="REMESH", resolution=32)
+    remesh = next(c for c in root.children if c.canor.role == "REMESH")
+    assert [m.type for m in remesh.modifiers] == ["MESH_SEQUENCE_CACHE"]
+    assert sorted(o.name for o in bpy.data.objects if o.canor.role == "NONE") == ["toy"]  # no stray import
+
+    def counts():
+        out = []
+        for f in (1, 3):
+            sc.frame_set(f)
+            out.append(len(remesh.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices))
+        return out
+
+    still = counts()
+    assert still[0] == still[1] > 100
+    move_blob(root, 1, (0.0, 0.0, 0.2))
+    api.bake(sc, root, mode="REMESH", resolution=32)
+    assert next(c for c in root.children if c.canor.role == "REMESH") == remesh
+    moved = counts()
+    assert moved[0] == still[0] and moved[1] != still[1]
+
+
 def test_a_cancelled_bake_writes_nothing(scene, checkpoint, tmp_path):
     sc, obj = scene
     root = api.rig_object(obj, checkpoint)
