@@ -75,6 +75,11 @@ TRACK_DRAWS = 1
 # either, at 1.4 x the queries of sign changes alone, 7 % of the dense lattice's, at 128³
 # (benchmarks/meshing.py; tests/test_bundled_models.py holds the 64³ Stag to the dense mesh).
 MESH_SLOPE = 32.0
+# Marching cubes puts a vertex where the straight line between its edge's two corner logits
+# crosses 0; the logits are far from linear across a cell (they saturate), so each vertex is
+# then moved along its edge to the field's own crossing by MESH_EDGE_STEPS regula falsi steps
+# (``meshing.refine_on_edges``), one query a vertex a step.
+MESH_EDGE_STEPS = 2
 # With a reach (normalized units), a pose read from a shape (``Rigger.pose_of``) turns each blob
 # by the rotation that carries the centres around it (a Gaussian of that reach) onto where they
 # were read (``deform.centre_turns``), not by the network's rotation head: on a body lying on its
@@ -618,17 +623,19 @@ class Rigger:
     @torch.no_grad()
     def repose(self, rig: Rig, pose: Pose | None = None, resolution: int = 128,
                method: str = "coarse_to_fine", bound: float | None = None, draws: int | None = None,
-               slope: float | None = MESH_SLOPE) -> trimesh.Trimesh:
+               slope: float | None = MESH_SLOPE, edge_steps: int = MESH_EDGE_STEPS) -> trimesh.Trimesh:
         """The rig's shape in a new pose, as a marching-cubes mesh in object space.
 
         ``bound`` (normalized units, default the decoder's half-extent) is the half-side of
         the meshed cube. An empty mesh means the decoder saw no surface in that pose.
         ``draws``: as for ``decode``. ``slope``: the logits' slope bound coarse-to-fine meshing
         assumes (see ``MESH_SLOPE``); None: refine where coarse samples disagree only (faster,
-        but a part thinner than a coarse cell can be lost).
+        but a part thinner than a coarse cell can be lost). ``edge_steps``: root-finding steps
+        that move each vertex along its lattice edge onto the field's level (``MESH_EDGE_STEPS``;
+        0: where marching cubes' linear interpolation puts it).
         """
         mesh, _ = extract_mesh(self.field(self.decode(rig, pose, draws)), resolution, bound or self.cfg.half_extent,
-                               method, lipschitz=slope)
+                               method, lipschitz=slope, edge_steps=edge_steps)
         mesh.vertices = rig.normalization.to_object(mesh.vertices)
         return mesh
 

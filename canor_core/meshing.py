@@ -127,8 +127,14 @@ def coarse_to_fine_lattice(field: Field, res: int, bound: float, coarse_res: int
     return LatticeResult(values.numpy(), bound, n_queries)
 
 
-def lattice_to_mesh(lattice: LatticeResult) -> trimesh.Trimesh:
-    """Marching cubes of the 0.5 occupancy level; an empty mesh when there is no surface."""
+def lattice_to_mesh(lattice: LatticeResult, field: Field | None = None, edge_steps: int = 0,
+                    chunk: int = 65536) -> trimesh.Trimesh:
+    """Marching cubes of the 0.5 occupancy level; an empty mesh when there is no surface.
+
+    Marching cubes puts each vertex on its lattice edge where the line between the edge's two
+    corner values crosses the level. ``field`` and ``edge_steps``: then move it to where the
+    field itself crosses, by that many regula falsi steps along the edge (``refine_on_edges``).
+    """
     values = lattice.values
     if not (values.max() > LEVEL and values.min() < LEVEL):
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64), process=False)
@@ -139,21 +145,85 @@ def lattice_to_mesh(lattice: LatticeResult) -> trimesh.Trimesh:
     # lattice caps it, the cap lying a negligible fraction of a cell outside, clipped back.
     outside = float(min(values.min(), LEVEL)) - 1e6
     padded = np.pad(values, 1, constant_values=outside)
-    verts, faces, _, _ = marching_cubes(padded, level=LEVEL, spacing=(step, step, step),
-                                        gradient_direction="ascent")
+    verts, faces, _, _ = marching_cubes(padded, level=LEVEL, gradient_direction="ascent")
     # 'ascent' keeps faces counter-clockwise seen from outside for inside-positive fields.
-    verts = np.clip(verts - step - lattice.bound, -lattice.bound, lattice.bound)
+    verts = verts - 1.0  # lattice index coordinates
+    if field is not None and edge_steps > 0:
+        verts = refine_on_edges(field, values, verts, lattice.bound, edge_steps, chunk)
+    verts = np.clip(verts * step - lattice.bound, -lattice.bound, lattice.bound)
     return trimesh.Trimesh(verts, faces, process=False)
 
 
+def refine_on_edges(field: Field, values: np.ndarray, verts: np.ndarray, bound: float, steps: int,
+                    chunk: int = 65536) -> np.ndarray:
+    """Marching-cubes vertices moved along their lattice edges to the field's own level crossing.
+
+    A vertex of ``marching_cubes`` lies on the edge between two lattice points whose values
+    straddle the level, at the crossing of the straight line between the two values. A network's
+    logits are not linear across a cell, so that point is off the surface by up to a fraction of
+    a cell. Each step evaluates the field once per vertex and keeps the bracket (Illinois regula
+    falsi), so a vertex never leaves its edge and the mesh's connectivity and orientation are
+    those of marching cubes. Vertices on a lattice point, or on an edge leaving the lattice (the
+    cap ``lattice_to_mesh`` adds), stay where they are.
+
+    Shapes: values (R+1, R+1, R+1), verts (V, 3) in lattice index coordinates -> (V, 3)
+    """
+    res = values.shape[0] - 1
+    frac = np.abs(verts - np.round(verts))
+    axis = frac.argmax(1)
+    rows = np.arange(len(verts))
+    lo = np.round(verts).astype(np.int64)
+    lo[rows, axis] = np.floor(verts[rows, axis]).astype(np.int64)
+    hi = lo.copy()
+    hi[rows, axis] += 1
+    movable = (frac[rows, axis] > 0) & (lo.min(1) >= 0) & (hi.max(1) <= res)
+    sel = np.nonzero(movable)[0]
+    if not len(sel):
+        return verts
+    lo, hi, axis, i = lo[sel], hi[sel], axis[sel], np.arange(len(sel))
+    # Brackets [t0, t1] along each edge with the field's values there (float64: the steps divide).
+    f0 = values[lo[:, 0], lo[:, 1], lo[:, 2]].astype(np.float64)
+    f1 = values[hi[:, 0], hi[:, 1], hi[:, 2]].astype(np.float64)
+    t0, t1 = np.zeros(len(sel)), np.ones(len(sel))
+    t = verts[sel, axis] - lo[i, axis]
+    kept = np.zeros(len(sel), np.int8)  # which end the last step kept: +1 the low end, -1 the high end
+    scale = 2.0 * bound / res
+    for _ in range(steps):
+        points = lo.astype(np.float64)
+        points[i, axis] += t
+        with torch.no_grad():
+            ft = _evaluate(field, torch.from_numpy((points * scale - bound).astype(np.float32)), chunk)
+        ft = ft.double().numpy()
+        low_side = (ft > LEVEL) == (f0 > LEVEL)  # the crossing lies between t and t1
+        # Illinois: halve the value of an end kept twice in a row, so the bracket shrinks at both ends.
+        f1 = np.where(low_side & (kept == -1), 0.5 * f1, f1)
+        f0 = np.where(~low_side & (kept == 1), 0.5 * f0, f0)
+        t0, f0 = np.where(low_side, t, t0), np.where(low_side, ft, f0)
+        t1, f1 = np.where(low_side, t1, t), np.where(low_side, f1, ft)
+        kept = np.where(low_side, -1, 1).astype(np.int8)
+        denom = f0 - f1
+        t = np.where(denom != 0, t0 + f0 / np.where(denom != 0, denom, 1.0) * (t1 - t0), 0.5 * (t0 + t1))
+        t = np.clip(t, t0, t1)
+    out = verts.copy()
+    out[sel, axis] = lo[i, axis] + t
+    return out
+
+
 def extract_mesh(field: Field, res: int = 128, bound: float = 1.0, method: str = "coarse_to_fine",
-                 chunk: int = 65536, lipschitz: float | None = None) -> tuple[trimesh.Trimesh, int]:
+                 chunk: int = 65536, lipschitz: float | None = None,
+                 edge_steps: int = 0) -> tuple[trimesh.Trimesh, int]:
     """Mesh of a field's 0.5 level over [-bound, bound]³; returns (mesh, queries made).
-    ``lipschitz``: as for ``coarse_to_fine_lattice`` (ignored by the dense method)."""
+    ``lipschitz``: as for ``coarse_to_fine_lattice`` (ignored by the dense method).
+    ``edge_steps``: as for ``lattice_to_mesh`` (each step queries the field once per vertex)."""
     if method == "coarse_to_fine":
         lattice = coarse_to_fine_lattice(field, res, bound, chunk=chunk, lipschitz=lipschitz)
     elif method == "dense":
         lattice = dense_lattice(field, res, bound, chunk)
     else:
         raise InputError(f"meshing method must be 'coarse_to_fine' or 'dense', got {method!r}")
-    return lattice_to_mesh(lattice), lattice.n_queries
+    queried = [lattice.n_queries]
+
+    def counted(points: torch.Tensor) -> torch.Tensor:
+        queried[0] += points.shape[0]
+        return field(points)
+    return lattice_to_mesh(lattice, counted, edge_steps, chunk), queried[0]

@@ -95,3 +95,27 @@ def test_default_coarse_resolution_suits_any_resolution():
     assert [_default_coarse(r) for r in (128, 64, 48, 24, 33, 16, 8)] == [32, 16, 12, 12, 33, 8, 8]
     a = coarse_to_fine_lattice(sphere_logits(), 48, 1.0)
     assert a.values.shape == (49, 49, 49)
+
+
+@pytest.mark.parametrize("method", ["dense", "coarse_to_fine"])
+def test_edge_steps_put_vertices_on_a_nonlinear_fields_surface(method):
+    """A network's logits saturate across the surface; marching cubes' linear interpolation
+    between corners then puts vertices off it. Root-finding along each edge puts them back,
+    with marching cubes' faces, a closed surface (the cap too) and the queries counted."""
+    center, radius = torch.tensor([0.1, -0.05, 0.02]), 0.55
+
+    def steep(p):
+        return 8.0 * torch.tanh(30.0 * (radius - (p - center).norm(dim=-1)))
+
+    def error(mesh):  # distance of each vertex off the sphere, away from the cap at x = 0.6
+        d = np.abs(np.linalg.norm(mesh.vertices - center.numpy(), axis=1) - radius)
+        return d[mesh.vertices[:, 0] < 0.59]
+
+    plain, q0 = extract_mesh(steep, res=32, bound=0.6, method=method)
+    refined, q2 = extract_mesh(steep, res=32, bound=0.6, method=method, edge_steps=2)
+    assert np.array_equal(plain.faces, refined.faces) and refined.is_watertight and refined.volume > 0
+    assert error(plain).max() > 1e-3 and error(refined).max() < 1e-4 and error(refined).mean() < 1e-5
+    moved = np.abs(refined.vertices - plain.vertices)
+    assert ((moved > 1e-9).sum(1) <= 1).all()  # each vertex moved along one axis: its lattice edge
+    assert np.isclose(refined.vertices[:, 0].max(), 0.6)  # the cap stays on the lattice face
+    assert q2 - q0 == pytest.approx(2 * len(refined.vertices), rel=0.05)  # one query a vertex a step

@@ -30,7 +30,7 @@ import trimesh
 
 from canor_core import Rigger
 from canor_core.deform import blob_skinning
-from canor_core.inference import MESH_SLOPE, Normalization, surface_samples
+from canor_core.inference import MESH_EDGE_STEPS, MESH_SLOPE, Normalization, surface_samples
 
 from .data import SampleSpec, sdf_frame_mesh
 from .geometry import nearest_parts, winding_inside
@@ -314,7 +314,8 @@ def protocol(rigger: Rigger, max_targets: int | None, resolution: int) -> dict:
     targets = f"later frames (at most {max_targets})" if max_targets else "all later frames"
     return {"source": "frame 0", "targets": targets,
             "iou_points": IOU_POINTS, "iou_box": IOU_BOX, "chamfer_points": CHAMFER_POINTS,
-            "mesh_resolution": resolution, "mesh_slope": MESH_SLOPE, "support": rigger.support,
+            "mesh_resolution": resolution, "mesh_slope": MESH_SLOPE,
+            "mesh_edge_steps": MESH_EDGE_STEPS, "support": rigger.support,
             "blob_draws": rigger.draws,
             **({"centre_turns": rigger.turns} if rigger.turns is not None else {}),
             **({"field_draws": fields} if fields > 1 else {})}
