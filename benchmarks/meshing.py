@@ -2,6 +2,8 @@
 
     python benchmarks/meshing.py animals --clips Stag/Walk
     python benchmarks/meshing.py characters quadruped fish laptop --draws 1
+    python benchmarks/meshing.py animals characters quadruped --preview --threads 1
+    python benchmarks/meshing.py animals characters quadruped --bake --threads 1 --repeats 2
 
 Coarse-to-fine meshing (``canor_core.meshing``) refines the cells whose corners disagree about
 inside/outside; a part thinner than a coarse cell (a leg, an antler, a forearm: the 128³ default
@@ -17,8 +19,10 @@ lattice that it misses (their corners are not all exact, so marching cubes mispl
 surface there). ``canor_core.inference.MESH_SLOPE`` is the bound the add-on and the cards use.
 
 ``--preview``: instead, the live preview's cost: ``Rigger.repose`` of each model's bundled sample
-at rest, at the preview's resolution and draws, with sign changes only and with ``MESH_SLOPE``
-(median seconds of ``--repeats`` alternating runs; compare the ratio, not the absolute times).
+at rest, at the preview's resolution and draws, with sign changes only, with ``MESH_SLOPE``, and
+with ``MESH_SLOPE`` and the root-finding of ``MESH_EDGE_STEPS`` (median seconds of ``--repeats``
+alternating runs; compare the ratios, not the absolute times). ``--bake``: the same at
+``--resolution`` with the model's field draws, as the neural remesh bake runs it.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
-from canor_core.inference import MESH_SLOPE  # noqa: E402
+from canor_core.inference import MESH_EDGE_STEPS, MESH_SLOPE  # noqa: E402
 from canor_core.meshing import coarse_to_fine_lattice, crossing_cells, dense_lattice  # noqa: E402
 from training.evaluate import card_test_clips, target_frames  # noqa: E402
 
@@ -50,29 +54,40 @@ def lookup_field(values: np.ndarray, bound: float):
     return field
 
 
-def time_preview(models: list[str], repeats: int) -> None:
-    """The live preview's decode + mesh of each model's sample, without and with the slope bound."""
+def time_repose(models: list[str], repeats: int, bake: bool, resolution: int) -> None:
+    """``Rigger.repose`` of each model's sample at rest: the live preview's (``bake`` False: its
+    resolution and draws) or the neural remesh bake's (``resolution``, the Rigger's field draws),
+    with sign changes only, with ``MESH_SLOPE``, and with ``MESH_SLOPE`` and ``MESH_EDGE_STEPS``."""
     import statistics
 
     import trimesh
 
-    from canor_blender.preview import PREVIEW_DRAWS  # the add-on's live preview (imports bpy)
-    from canor_blender.props import PREVIEW_RESOLUTION
     from canor_core.inference import MODELS_DIR
 
-    print(f"preview: {PREVIEW_RESOLUTION}³, {PREVIEW_DRAWS} draw(s), {torch.get_num_threads()} thread(s)")
+    if bake:
+        draws, what = None, "remesh bake"
+    else:
+        from canor_blender.preview import PREVIEW_DRAWS  # the add-on's live preview (imports bpy)
+        from canor_blender.props import PREVIEW_RESOLUTION
+        draws, resolution, what = PREVIEW_DRAWS, PREVIEW_RESOLUTION, "preview"
+    variants = {"sign changes only": {"slope": None, "edge_steps": 0},
+                f"slope {MESH_SLOPE:g}": {"slope": MESH_SLOPE, "edge_steps": 0},
+                f"slope {MESH_SLOPE:g}, {MESH_EDGE_STEPS} edge steps": {"slope": MESH_SLOPE,
+                                                                       "edge_steps": MESH_EDGE_STEPS}}
+    shown = draws if draws is not None else "the model's"
+    print(f"{what}: {resolution}³, {shown} draw(s), {torch.get_num_threads()} thread(s)")
     for model in models:
         rigger = Rigger.load(model)
         rig = rigger.rig(trimesh.load(MODELS_DIR / f"{model}.sample.ply", process=False))
-        times: dict[float | None, list[float]] = {None: [], MESH_SLOPE: []}
+        times: dict[str, list[float]] = {name: [] for name in variants}
         for _ in range(repeats):
-            for slope in times:
+            for name, options in variants.items():
                 t0 = time.perf_counter()
-                rigger.repose(rig, resolution=PREVIEW_RESOLUTION, draws=PREVIEW_DRAWS, slope=slope)
-                times[slope].append(time.perf_counter() - t0)
-        plain, bounded = (statistics.median(times[k]) for k in (None, MESH_SLOPE))
-        print(f"  {model}: sign changes only {plain:.3f} s, slope {MESH_SLOPE:g} {bounded:.3f} s "
-              f"({bounded / plain:.2f} x)")
+                rigger.repose(rig, resolution=resolution, draws=draws, **options)
+                times[name].append(time.perf_counter() - t0)
+        medians = {name: statistics.median(t) for name, t in times.items()}
+        plain = medians["sign changes only"]
+        print(f"  {model}: " + ", ".join(f"{name} {t:.3f} s ({t / plain:.2f} x)" for name, t in medians.items()))
 
 
 def main() -> None:
@@ -84,11 +99,12 @@ def main() -> None:
     parser.add_argument("--draws", type=int, default=None, help="field draws (default: the Rigger's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--preview", action="store_true", help="time the live preview instead")
+    parser.add_argument("--bake", action="store_true", help="time the remesh bake's repose instead")
     parser.add_argument("--repeats", type=int, default=4)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    if args.preview:
-        time_preview(args.models, args.repeats)
+    if args.preview or args.bake:
+        time_repose(args.models, args.repeats, args.bake, args.resolution)
         return
     print(f"resolution {args.resolution}; MESH_SLOPE = {MESH_SLOPE:g}")
     for model in args.models:

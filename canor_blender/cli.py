@@ -26,6 +26,7 @@ from pathlib import Path
 import bpy
 
 from . import api, models
+from .cache import safe_name
 
 
 class _Parser(argparse.ArgumentParser):
@@ -46,7 +47,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="also write one mesh file per frame in this format")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing output .blend (and frame files of the same names)")
+                   help="replace an existing output .blend (its caches go with it) and frame files of the same names")
     return p
 
 
@@ -169,6 +170,7 @@ def repose(argv: list[str]) -> Path:
     blend = out / f"{mesh_path.stem}_canor.blend"
     if blend.exists() and not args.overwrite:
         raise api.RigError(f"{blend} exists; pass --overwrite to replace it")
+    replaced = _caches_of(blend) if blend.is_file() else []
     obj = _load_mesh_object(mesh_path, args.object)
     _drop_armature(obj)
     scene = bpy.context.scene
@@ -199,8 +201,31 @@ def repose(argv: list[str]) -> Path:
             if shown.name != shown_name and not args.overwrite:  # Blender renamed it (a name taken)
                 _refuse_taken_frames(shown.name, frames, out / "frames", args.meshes)
             write_frame_meshes(scene, shown, frames, out / "frames", args.meshes, made=made)
+    for path in replaced:  # the replaced .blend's caches: nothing refers to them now
+        if path != cache:
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
     print(f"[canor] wrote {blend} and {cache}")
     return blend
+
+
+def _caches_of(blend: Path) -> list[Path]:
+    """The caches the rigs of an output .blend that a job replaces baked next to it (named after
+    it: a cache elsewhere, or of another .blend, may be used by another file and is left alone).
+    Opens the file (the job then opens or imports its input); one that cannot be read has none."""
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False)
+    except RuntimeError:
+        return []
+    prefix = f"{safe_name(blend.stem)}_"
+    found = []
+    for root in (o for o in bpy.data.objects if o.canor.role == "ROOT" and o.canor.source is not None):
+        for mode in ("KEEP", "REMESH"):
+            with contextlib.suppress(api.RigError):
+                path = api.cache_file(root, mode)
+                if path.parent.resolve() == blend.parent.resolve() and path.name.startswith(prefix):
+                    found.append(path)
+    return found
 
 
 @contextlib.contextmanager

@@ -148,6 +148,10 @@ out["restore_first"] = out["restore"]
 run("restore", work / "toy.obj", extra=("--meshes", "obj", "--overwrite"))
 out["restore"]["same_blend"] = (work / "out_restore" / "toy_canor.blend").read_bytes() == first
 out["restore"]["frames"] = sorted(p.name for p in (work / "out_restore" / "frames").iterdir())
+# --overwrite over a finished job that succeeds: the replaced .blend's cache goes with it.
+run("again", work / "toy.obj")
+out["again_first"] = out["again"]
+run("again", work / "toy.obj", extra=("--overwrite",))
 with contextlib.redirect_stdout(io.StringIO()):
     out["help"] = cli.main(["--help"])
 print("RESULT " + json.dumps(out))
@@ -194,4 +198,9 @@ def test_installed_cli_reposes_every_input_kind_and_refuses_bad_input(tmp_path, 
     assert first["rc"] == 0 and again["rc"] == 1 and len(again["err"]) == 1, (first, again)
     assert again["same_blend"] and again["frames"] == ["toy_0002.obj"], again
     assert again["written"] == sorted([*first["written"], "frames"]), (first, again)  # the old cache, no new one
+    first, again = out["again_first"], out["again"]
+    assert first["rc"] == 0 and again["rc"] == 0, (first, again)
+    caches = [[n for n in job["written"] if n.endswith(".pc2")] for job in (first, again)]
+    assert len(caches[0]) == len(caches[1]) == 1 and caches[0] != caches[1], (first, again)  # no orphan
+    assert again["written"] == ["toy_canor.blend", *caches[1]], again
     assert out["help"] == 0
