@@ -147,7 +147,7 @@ def lattice_to_mesh(lattice: LatticeResult, field: Field | None = None, edge_ste
     padded = np.pad(values, 1, constant_values=outside)
     verts, faces, _, _ = marching_cubes(padded, level=LEVEL, gradient_direction="ascent")
     # 'ascent' keeps faces counter-clockwise seen from outside for inside-positive fields.
-    verts = verts - 1.0  # lattice index coordinates
+    verts = verts.astype(np.float64) - 1.0  # lattice index coordinates
     if field is not None and edge_steps > 0:
         verts = refine_on_edges(field, values, verts, lattice.bound, edge_steps, chunk)
     verts = np.clip(verts * step - lattice.bound, -lattice.bound, lattice.bound)
@@ -158,16 +158,18 @@ def refine_on_edges(field: Field, values: np.ndarray, verts: np.ndarray, bound: 
                     chunk: int = 65536) -> np.ndarray:
     """Marching-cubes vertices moved along their lattice edges to the field's own level crossing.
 
-    A vertex of ``marching_cubes`` lies on the edge between two lattice points whose values
+    Most vertices of ``marching_cubes`` lie on the edge between two lattice points whose values
     straddle the level, at the crossing of the straight line between the two values. A network's
     logits are not linear across a cell, so that point is off the surface by up to a fraction of
-    a cell. Each step evaluates the field once per vertex and keeps the bracket (Illinois regula
-    falsi), so a vertex never leaves its edge and the mesh's connectivity and orientation are
-    those of marching cubes. Vertices on a lattice point, or on an edge leaving the lattice (the
-    cap ``lattice_to_mesh`` adds), stay where they are.
+    a cell. Each step evaluates the field once per such vertex and keeps the bracket (Illinois
+    regula falsi), so a vertex never leaves its edge and the mesh's connectivity and orientation
+    are those of marching cubes. The others stay where marching cubes put them: a vertex on a
+    lattice point, one inside a cell (Lewiner's marching cubes adds one to resolve an ambiguous
+    cell), and one on an edge leaving the lattice (the cap ``lattice_to_mesh`` adds).
 
-    Shapes: values (R+1, R+1, R+1), verts (V, 3) in lattice index coordinates -> (V, 3)
+    Shapes: values (R+1, R+1, R+1), verts (V, 3) in lattice index coordinates -> (V, 3) float64
     """
+    verts = np.asarray(verts, np.float64)
     res = values.shape[0] - 1
     frac = np.abs(verts - np.round(verts))
     axis = frac.argmax(1)
@@ -176,14 +178,18 @@ def refine_on_edges(field: Field, values: np.ndarray, verts: np.ndarray, bound: 
     lo[rows, axis] = np.floor(verts[rows, axis]).astype(np.int64)
     hi = lo.copy()
     hi[rows, axis] += 1
-    movable = (frac[rows, axis] > 0) & (lo.min(1) >= 0) & (hi.max(1) <= res)
+    on_edge = (frac > 0).sum(1) == 1  # two whole coordinates: on a lattice edge, not inside a cell
+    movable = on_edge & (lo.min(1) >= 0) & (hi.max(1) <= res)
     sel = np.nonzero(movable)[0]
+    lo, hi, axis = lo[sel], hi[sel], axis[sel]
+    # Brackets [t0, t1] along each edge with the field's values there (float64: the steps divide).
+    f0 = values[lo[:, 0], lo[:, 1], lo[:, 2]].astype(np.float64) - LEVEL
+    f1 = values[hi[:, 0], hi[:, 1], hi[:, 2]].astype(np.float64) - LEVEL
+    straddle = (f0 > 0) != (f1 > 0)
+    sel, lo, axis, f0, f1 = sel[straddle], lo[straddle], axis[straddle], f0[straddle], f1[straddle]
     if not len(sel):
         return verts
-    lo, hi, axis, i = lo[sel], hi[sel], axis[sel], np.arange(len(sel))
-    # Brackets [t0, t1] along each edge with the field's values there (float64: the steps divide).
-    f0 = values[lo[:, 0], lo[:, 1], lo[:, 2]].astype(np.float64)
-    f1 = values[hi[:, 0], hi[:, 1], hi[:, 2]].astype(np.float64)
+    i = np.arange(len(sel))
     t0, t1 = np.zeros(len(sel)), np.ones(len(sel))
     t = verts[sel, axis] - lo[i, axis]
     kept = np.zeros(len(sel), np.int8)  # which end the last step kept: +1 the low end, -1 the high end
@@ -193,17 +199,16 @@ def refine_on_edges(field: Field, values: np.ndarray, verts: np.ndarray, bound: 
         points[i, axis] += t
         with torch.no_grad():
             ft = _evaluate(field, torch.from_numpy((points * scale - bound).astype(np.float32)), chunk)
-        ft = ft.double().numpy()
-        low_side = (ft > LEVEL) == (f0 > LEVEL)  # the crossing lies between t and t1
+        ft = ft.double().numpy() - LEVEL
+        low_side = (ft > 0) == (f0 > 0)  # the crossing lies between t and t1
         # Illinois: halve the value of an end kept twice in a row, so the bracket shrinks at both ends.
         f1 = np.where(low_side & (kept == -1), 0.5 * f1, f1)
         f0 = np.where(~low_side & (kept == 1), 0.5 * f0, f0)
         t0, f0 = np.where(low_side, t, t0), np.where(low_side, ft, f0)
         t1, f1 = np.where(low_side, t1, t), np.where(low_side, f1, ft)
         kept = np.where(low_side, -1, 1).astype(np.int8)
-        denom = f0 - f1
-        t = np.where(denom != 0, t0 + f0 / np.where(denom != 0, denom, 1.0) * (t1 - t0), 0.5 * (t0 + t1))
-        t = np.clip(t, t0, t1)
+        # The ends straddle the level (one above it, one at or below), so f0 - f1 is never 0.
+        t = np.clip(t0 + f0 / (f0 - f1) * (t1 - t0), t0, t1)
     out = verts.copy()
     out[sel, axis] = lo[i, axis] + t
     return out

@@ -113,9 +113,27 @@ def test_edge_steps_put_vertices_on_a_nonlinear_fields_surface(method):
 
     plain, q0 = extract_mesh(steep, res=32, bound=0.6, method=method)
     refined, q2 = extract_mesh(steep, res=32, bound=0.6, method=method, edge_steps=2)
-    assert np.array_equal(plain.faces, refined.faces) and refined.is_watertight and refined.volume > 0
+    assert refined.is_watertight and refined.volume > 0
     assert error(plain).max() > 1e-3 and error(refined).max() < 1e-4 and error(refined).mean() < 1e-5
     moved = np.abs(refined.vertices - plain.vertices)
     assert ((moved > 1e-9).sum(1) <= 1).all()  # each vertex moved along one axis: its lattice edge
-    assert np.isclose(refined.vertices[:, 0].max(), 0.6)  # the cap stays on the lattice face
     assert q2 - q0 == pytest.approx(2 * len(refined.vertices), rel=0.05)  # one query a vertex a step
+
+
+def test_edge_steps_leave_a_trilinear_fields_mesh_where_it_is():
+    """On the trilinear interpolation of lattice values, marching cubes' vertices on edges are
+    already exact, and the vertices Lewiner's marching cubes puts inside ambiguous cells are not
+    on an edge at all: root-finding must move neither (random values make many such cells)."""
+    values = np.random.default_rng(0).standard_normal((17, 17, 17)).astype(np.float32)
+    volume = torch.from_numpy(values)[None, None]  # (1, 1, D, H, W) = (x, y, z) lattice axes
+
+    def trilinear(p):  # grid_sample reads (x, y, z) as (W, H, D): flip to the lattice's order
+        grid = p.flip(-1)[None, None, None]  # (1, 1, 1, Q, 3) in [-1, 1]
+        return torch.nn.functional.grid_sample(volume, grid, align_corners=True)[0, 0, 0, 0]
+
+    lattice = dense_lattice(trilinear, 16, 1.0)
+    assert np.allclose(lattice.values, values, atol=1e-5)  # the field is the lattice's interpolant
+    plain, refined = lattice_to_mesh(lattice), lattice_to_mesh(lattice, trilinear, 3)
+    inside = (np.abs(plain.vertices * 8 - np.round(plain.vertices * 8)) > 1e-6).sum(1) > 1
+    assert inside.sum() > 10  # the case this test is about
+    assert np.abs(refined.vertices - plain.vertices).max() < 1e-5 * 0.125

@@ -206,9 +206,11 @@ def target_frames(n_frames: int, max_targets: int | None = None) -> list[int]:
 
 def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None = None, resolution: int = 128,
                       seed: int = 0, methods: Sequence[str] = METHODS,
-                      tracker_options: dict | None = None) -> dict[str, dict[str, float]]:
+                      tracker_options: dict | None = None, meshing: dict | None = None) -> dict[str, dict[str, float]]:
     """Mean metrics over the targets of one sequence, per method (those of ``methods``).
-    ``tracker_options``: ``SurfaceTracker`` options for keep my mesh (default: the add-on's)."""
+    ``tracker_options``: ``SurfaceTracker`` options for keep my mesh (default: the add-on's).
+    ``meshing``: how the decoded re-pose is meshed (``mesh_options``: ``Rigger.repose``'s ``slope``
+    and ``edge_steps``; default the add-on's)."""
     methods = tuple(methods)
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
@@ -236,7 +238,7 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         true_inside = target.inside(probe_obj)
         if "canor" in methods:
             pred_inside = rigger.occupancy(rig, probe_obj, decoded=decoded) > 0.5
-            mesh = rigger.repose(rig, pose, resolution=resolution)
+            mesh = rigger.repose(rig, pose, resolution=resolution, **mesh_options(meshing))
             pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, seed + 3)) if len(mesh.faces)
                             else np.zeros((0, 3)))
             per_method["canor"].append(_scores(pred_inside, pred_surface, true_inside, true_surface))
@@ -295,27 +297,36 @@ def _fold_fraction(mesh: trimesh.Trimesh, reference: trimesh.Trimesh) -> float:
     return float(((normals(mesh) * normals(reference)).sum(1) < 0).mean()) if len(mesh.faces) else 0.0
 
 
+def mesh_options(meshing: dict | None = None) -> dict:
+    """``Rigger.repose``'s meshing options: the add-on's (``MESH_SLOPE``, ``MESH_EDGE_STEPS``),
+    with those of ``meshing`` instead where given."""
+    return {"slope": MESH_SLOPE, "edge_steps": MESH_EDGE_STEPS} | (meshing or {})
+
+
 def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | None = None, resolution: int = 128,
-             log=print, methods: Sequence[str] = METHODS) -> dict:
-    """Per-sequence and mean metrics for every method (of ``methods``), as a JSON-ready dict."""
+             log=print, methods: Sequence[str] = METHODS, meshing: dict | None = None) -> dict:
+    """Per-sequence and mean metrics for every method (of ``methods``), as a JSON-ready dict.
+    ``meshing``: as for ``evaluate_sequence``."""
     rows = {}
     for i, seq in enumerate(sequences, 1):
         t0 = time.perf_counter()
-        rows[seq.name] = evaluate_sequence(rigger, seq, max_targets, resolution, methods=methods)
+        rows[seq.name] = evaluate_sequence(rigger, seq, max_targets, resolution, methods=methods, meshing=meshing)
         scores = ", ".join(f"{METHOD_NAMES[m]} {r['iou']:.4f}" for m, r in rows[seq.name].items())
         log(f"[eval] {i}/{len(sequences)} {seq.name}: IoU {scores} ({time.perf_counter() - t0:.0f} s)")
-    return {"sequences": rows, "mean": mean_rows(rows), "protocol": protocol(rigger, max_targets, resolution)}
+    return {"sequences": rows, "mean": mean_rows(rows), "protocol": protocol(rigger, max_targets, resolution, meshing)}
 
 
-def protocol(rigger: Rigger, max_targets: int | None, resolution: int) -> dict:
+def protocol(rigger: Rigger, max_targets: int | None, resolution: int, meshing: dict | None = None) -> dict:
     """How ``evaluate`` measures: the split's frames, the metrics' samples and the inference
-    settings the decoded re-pose depends on (a card measured under another is not reused)."""
+    settings the decoded re-pose depends on (a card measured under another is not reused).
+    ``meshing``: as for ``evaluate_sequence``."""
     fields = min(rigger.field_draws, rigger.draws)
+    meshing = mesh_options(meshing)
     targets = f"later frames (at most {max_targets})" if max_targets else "all later frames"
     return {"source": "frame 0", "targets": targets,
             "iou_points": IOU_POINTS, "iou_box": IOU_BOX, "chamfer_points": CHAMFER_POINTS,
-            "mesh_resolution": resolution, "mesh_slope": MESH_SLOPE,
-            "mesh_edge_steps": MESH_EDGE_STEPS, "support": rigger.support,
+            "mesh_resolution": resolution, "mesh_slope": meshing["slope"],
+            "mesh_edge_steps": meshing["edge_steps"], "support": rigger.support,
             "blob_draws": rigger.draws,
             **({"centre_turns": rigger.turns} if rigger.turns is not None else {}),
             **({"field_draws": fields} if fields > 1 else {})}
