@@ -40,7 +40,7 @@ def newton(field, vertices: np.ndarray, steps: int, clamp: float) -> np.ndarray:
     for _ in range(steps):
         x = x.detach().requires_grad_(True)
         with torch.enable_grad():
-            f = field(x)
+            f = field(x).to(x.device)
             (g,) = torch.autograd.grad(f.sum(), x)
         x = (x - (f / (g.pow(2).sum(1) + 1e-8))[:, None].detach() * g).clamp(x - clamp, x + clamp).detach()
     return x.numpy()

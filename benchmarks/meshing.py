@@ -102,6 +102,8 @@ def main() -> None:
     parser.add_argument("--bake", action="store_true", help="time the remesh bake's repose instead")
     parser.add_argument("--repeats", type=int, default=4)
     args = parser.parse_args()
+    if args.preview and args.bake:
+        parser.error("--preview and --bake time different things: pass one")
     torch.set_num_threads(args.threads)
     if args.preview or args.bake:
         time_repose(args.models, args.repeats, args.bake, args.resolution)

@@ -644,21 +644,32 @@ def _attach_remesh(root: bpy.types.Object, path: Path) -> bpy.types.Object:
         mod.cache_file.filepath = _blend_path(path)
         return existing
     before, caches_before = set(bpy.data.objects), set(bpy.data.cache_files)
-    bpy.ops.wm.alembic_import(filepath=str(path), as_background_job=False)
+
+    def undo_import(reason: str) -> RigError:  # the bake's import leaves nothing behind when it fails
+        for o in [o for o in bpy.data.objects if o not in before]:
+            data = o.data
+            bpy.data.objects.remove(o)
+            if isinstance(data, bpy.types.Mesh) and data.users == 0:
+                bpy.data.meshes.remove(data)
+        for c in [c for c in bpy.data.cache_files if c not in caches_before]:
+            bpy.data.cache_files.remove(c)
+        return RigError(reason)
+
+    try:
+        bpy.ops.wm.alembic_import(filepath=str(path), as_background_job=False)
+    except RuntimeError as exc:
+        raise undo_import(f"Blender's Alembic importer failed for {path} ({str(exc).strip()[:200]})") from None
     new = [o for o in bpy.data.objects if o not in before]
     caches = [c for c in bpy.data.cache_files if c not in caches_before]
     if len(new) != 1 or len(caches) != 1:
-        for o in new:
-            bpy.data.objects.remove(o)
-        raise RigError(f"importing {path} made {len(new)} objects and {len(caches)} cache files, expected 1 each")
+        raise undo_import(f"importing {path} made {len(new)} objects and {len(caches)} cache files, expected 1 each")
     obj = new[0]
     mod = next((m for m in obj.modifiers if m.type == "MESH_SEQUENCE_CACHE"), None)
     if mod is None:
         # Nothing moved over the range: the file holds one sample and imports as a static mesh.
         # It plays through the modifier all the same, so a later bake of a moving range updates it.
         if len(caches[0].object_paths) != 1:
-            bpy.data.objects.remove(obj)
-            raise RigError(f"{path} holds {len(caches[0].object_paths)} objects, expected 1")
+            raise undo_import(f"{path} holds {len(caches[0].object_paths)} objects, expected 1")
         mod = obj.modifiers.new("MeshSequenceCache", "MESH_SEQUENCE_CACHE")
         mod.cache_file = caches[0]
         mod.object_path = caches[0].object_paths[0].path

@@ -201,8 +201,8 @@ def repose(argv: list[str]) -> Path:
             if shown.name != shown_name and not args.overwrite:  # Blender renamed it (a name taken)
                 _refuse_taken_frames(shown.name, frames, out / "frames", args.meshes)
             write_frame_meshes(scene, shown, frames, out / "frames", args.meshes, made=made)
-    for path in replaced:  # the replaced .blend's caches: nothing refers to them now
-        if path != cache:
+    for path in replaced:  # the replaced .blend's caches: the new .blend plays its own
+        if path.resolve() != Path(cache).resolve():
             with contextlib.suppress(OSError):
                 path.unlink(missing_ok=True)
     print(f"[canor] wrote {blend} and {cache}")
@@ -210,21 +210,27 @@ def repose(argv: list[str]) -> Path:
 
 
 def _caches_of(blend: Path) -> list[Path]:
-    """The caches the rigs of an output .blend that a job replaces baked next to it (named after
-    it: a cache elsewhere, or of another .blend, may be used by another file and is left alone).
+    """The caches an output .blend that a job replaces plays from its rigs' bakes: the files its
+    Mesh Cache and Mesh Sequence Cache modifiers read that are named after it and after one of
+    its rigs and lie next to it (a cache elsewhere, or of another .blend, is left alone).
     Opens the file (the job then opens or imports its input); one that cannot be read has none."""
     try:
         bpy.ops.wm.open_mainfile(filepath=str(blend), load_ui=False)
     except RuntimeError:
         return []
-    prefix = f"{safe_name(blend.stem)}_"
+    folder, prefix = blend.parent.resolve(), f"{safe_name(blend.stem)}_"
     found = []
-    for root in (o for o in bpy.data.objects if o.canor.role == "ROOT" and o.canor.source is not None):
-        for mode in ("KEEP", "REMESH"):
-            with contextlib.suppress(api.RigError):
-                path = api.cache_file(root, mode)
-                if path.parent.resolve() == blend.parent.resolve() and path.name.startswith(prefix):
-                    found.append(path)
+    for root in (o for o in bpy.data.objects if o.canor.role == "ROOT" and o.canor.rig_id):
+        source = root.canor.source
+        mod = source.modifiers.get(api.CACHE_MODIFIER) if source is not None else None
+        paths = [mod.filepath] if mod is not None and mod.type == "MESH_CACHE" else []
+        paths += [m.cache_file.filepath for c in root.children if c.canor.role == "REMESH"
+                  for m in c.modifiers if m.type == "MESH_SEQUENCE_CACHE" and m.cache_file is not None]
+        for name in paths:
+            path = Path(bpy.path.abspath(name))
+            if (path.parent.resolve() == folder and path.name.startswith(prefix)
+                    and path.stem.endswith(f"_{root.canor.rig_id}") and path.suffix in (".pc2", ".abc")):
+                found.append(path)
     return found
 
 
