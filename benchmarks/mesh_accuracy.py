@@ -2,6 +2,7 @@
 
     python benchmarks/mesh_accuracy.py animals --clips Stag/Idle Stag/Idle_Headlow
     python benchmarks/mesh_accuracy.py animals --clips Stag/Idle --resolutions 128 256
+    python benchmarks/mesh_accuracy.py animals --clips Stag/Idle --steps 2 --fit
 
 For each test clip of a model's card (``--clips``: those whose name contains one of them), each of
 the card's targets is posed and decoded as the card's evaluation does it, its field meshed once a
@@ -11,6 +12,8 @@ steps along their lattice edges (``canor_core.meshing.refine_on_edges``, what ``
 does with ``MESH_EDGE_STEPS``), and after two Newton steps along the field's gradient (clamped
 to half a cell; the alternative that leaves the lattice edges). Each mesh's CD-L1 and CD-L2 to the
 target are measured on the surface samples of the card's protocol (``training.evaluate``).
+The lattice spans the decoder's whole cube; with ``--fit``, also the cube fitted to the decoded
+shape (``canor_core.meshing.fitted_bound``, what ``Rigger.repose`` meshes with ``MESH_FIT``).
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
 from canor_core.inference import MESH_SLOPE, Normalization, surface_samples  # noqa: E402
-from canor_core.meshing import coarse_to_fine_lattice, lattice_to_mesh  # noqa: E402
+from canor_core.meshing import coarse_to_fine_lattice, fitted_bound, lattice_to_mesh  # noqa: E402
 from training.evaluate import card_test_clips, target_frames  # noqa: E402
 from training.metrics import CHAMFER_POINTS, chamfer  # noqa: E402
 
@@ -53,6 +56,7 @@ def main() -> None:
     parser.add_argument("--resolutions", type=int, nargs="+", default=[128])
     parser.add_argument("--steps", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--fit", action="store_true", help="also mesh the cube fitted to the decoded shape")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rigger = Rigger.load(args.model)
@@ -72,19 +76,21 @@ def main() -> None:
             pose = rigger.pose_of(seq.frames[t].mesh, rig, seed=0)
             with torch.no_grad():
                 field = rigger.field(rigger.decode(rig, pose))
-            for res in args.resolutions:
+            for res, fit in [(res, fit) for res in args.resolutions for fit in (False, True)[:1 + args.fit]]:
+                tag = f"{res}³{' fitted' if fit else ''}"
                 t0 = time.perf_counter()
                 with torch.no_grad():
-                    lattice = coarse_to_fine_lattice(field, res, bound, lipschitz=MESH_SLOPE)
+                    side = fitted_bound(field, res, bound, MESH_SLOPE)[0] if fit else bound
+                    lattice = coarse_to_fine_lattice(field, res, side, lipschitz=MESH_SLOPE)
                 plain = lattice_to_mesh(lattice)
-                seconds[f"{res}³ lattice"] = seconds.get(f"{res}³ lattice", 0.0) + time.perf_counter() - t0
-                variants = {f"{res}³ linear": plain.vertices}
+                seconds[f"{tag} lattice"] = seconds.get(f"{tag} lattice", 0.0) + time.perf_counter() - t0
+                variants = {f"{tag} linear": plain.vertices}
                 for steps in args.steps:
                     t0 = time.perf_counter()
-                    variants[f"{res}³ {steps} edge steps"] = lattice_to_mesh(lattice, field, steps).vertices
-                    seconds[f"{res}³ {steps} edge steps"] = (seconds.get(f"{res}³ {steps} edge steps", 0.0)
-                                                             + time.perf_counter() - t0)
-                variants[f"{res}³ 2 Newton steps"] = newton(field, plain.vertices, 2, bound / res)  # half a cell
+                    variants[f"{tag} {steps} edge steps"] = lattice_to_mesh(lattice, field, steps).vertices
+                    seconds[f"{tag} {steps} edge steps"] = (seconds.get(f"{tag} {steps} edge steps", 0.0)
+                                                            + time.perf_counter() - t0)
+                variants[f"{tag} 2 Newton steps"] = newton(field, plain.vertices, 2, side / res)  # half a cell
                 for name, verts in variants.items():
                     mesh = trimesh.Trimesh(rig.normalization.to_object(verts), plain.faces, process=False)
                     pred = norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, 3))  # the card's draw
@@ -95,12 +101,12 @@ def main() -> None:
         for name, values in rows.items():
             l1, l2 = np.mean(values, 0)
             means.setdefault(name, []).append((l1, l2))
-            print(f"  {name:>22}: CD-L1 {l1:.5f}  CD-L2 {l2:.5f}")
+            print(f"  {name:>29}: CD-L1 {l1:.5f}  CD-L2 {l2:.5f}")
     if len(sequences) > 1:
         print(f"\nmean of {len(sequences)} clips")
         for name, values in means.items():
             l1, l2 = np.mean(values, 0)
-            print(f"  {name:>22}: CD-L1 {l1:.5f}  CD-L2 {l2:.5f}")
+            print(f"  {name:>29}: CD-L1 {l1:.5f}  CD-L2 {l2:.5f}")
 
 
 if __name__ == "__main__":

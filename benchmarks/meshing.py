@@ -19,8 +19,9 @@ lattice that it misses (their corners are not all exact, so marching cubes mispl
 surface there). ``canor_core.inference.MESH_SLOPE`` is the bound the add-on and the cards use.
 
 ``--preview``: instead, the live preview's cost: ``Rigger.repose`` of each model's bundled sample
-at rest, at the preview's resolution and draws, with sign changes only, with ``MESH_SLOPE``, and
-with ``MESH_SLOPE`` and the root-finding of ``MESH_EDGE_STEPS`` (median seconds of ``--repeats``
+at rest, at the preview's resolution and draws, with sign changes only, with ``MESH_SLOPE``, with
+``MESH_SLOPE`` and the root-finding of ``MESH_EDGE_STEPS``, and with both on the lattice fitted to
+the decoded shape (``MESH_FIT``, what ``Rigger.repose`` does by default; median seconds of ``--repeats``
 alternating runs; compare the ratios, not the absolute times). ``--bake``: the same at
 ``--resolution`` with the model's field draws, as the neural remesh bake runs it.
 """
@@ -57,7 +58,8 @@ def lookup_field(values: np.ndarray, bound: float):
 def time_repose(models: list[str], repeats: int, bake: bool, resolution: int) -> None:
     """``Rigger.repose`` of each model's sample at rest: the live preview's (``bake`` False: its
     resolution and draws) or the neural remesh bake's (``resolution``, the Rigger's field draws),
-    with sign changes only, with ``MESH_SLOPE``, and with ``MESH_SLOPE`` and ``MESH_EDGE_STEPS``."""
+    with sign changes only, with ``MESH_SLOPE``, with ``MESH_SLOPE`` and ``MESH_EDGE_STEPS``, and
+    with both on the fitted lattice (``MESH_FIT``, the default)."""
     import statistics
 
     import trimesh
@@ -67,13 +69,15 @@ def time_repose(models: list[str], repeats: int, bake: bool, resolution: int) ->
     if bake:
         draws, what = None, "remesh bake"
     else:
-        from canor_blender.preview import PREVIEW_DRAWS  # the add-on's live preview (imports bpy)
+        from canor_blender.preview import PREVIEW_DRAWS, PREVIEW_FIT  # the add-on's preview (imports bpy)
         from canor_blender.props import PREVIEW_RESOLUTION
-        draws, resolution, what = PREVIEW_DRAWS, PREVIEW_RESOLUTION, "preview"
-    variants = {"sign changes only": {"slope": None, "edge_steps": 0},
-                f"slope {MESH_SLOPE:g}": {"slope": MESH_SLOPE, "edge_steps": 0},
-                f"slope {MESH_SLOPE:g}, {MESH_EDGE_STEPS} edge steps": {"slope": MESH_SLOPE,
-                                                                       "edge_steps": MESH_EDGE_STEPS}}
+        draws, resolution = PREVIEW_DRAWS, PREVIEW_RESOLUTION
+        what = f"preview (the add-on's: {'fitted' if PREVIEW_FIT else 'the whole'} lattice)"
+    steps = f"slope {MESH_SLOPE:g}, {MESH_EDGE_STEPS} edge steps"
+    variants = {"sign changes only": {"slope": None, "edge_steps": 0, "fit": False},
+                f"slope {MESH_SLOPE:g}": {"slope": MESH_SLOPE, "edge_steps": 0, "fit": False},
+                steps: {"slope": MESH_SLOPE, "edge_steps": MESH_EDGE_STEPS, "fit": False},
+                f"{steps}, fitted lattice": {"slope": MESH_SLOPE, "edge_steps": MESH_EDGE_STEPS, "fit": True}}
     shown = draws if draws is not None else "the model's"
     print(f"{what}: {resolution}³, {shown} draw(s), {torch.get_num_threads()} thread(s)")
     for model in models:

@@ -25,6 +25,10 @@ _state = {"due": None, "root": None, "job": None, "message": None}
 # average FIELD_DRAWS draws (canor_core.inference), which costs as many decodes; a preview is a
 # guide to the pose at a low resolution, and one decode keeps it interactive.
 PREVIEW_DRAWS = 1
+# Nor does it fit its lattice to the decoded shape (canor_core.inference.MESH_FIT): finding the
+# shape's cube costs a lattice half as fine first, 1.4 to 1.9 x the preview's time at 48³
+# (benchmarks/meshing.py --preview), for a guide.
+PREVIEW_FIT = False
 
 
 def _preview_object(root: bpy.types.Object) -> bpy.types.Object:
@@ -47,7 +51,8 @@ def _show(root: bpy.types.Object, vertices: np.ndarray, faces: np.ndarray) -> No
 def update(scene: bpy.types.Scene, root: bpy.types.Object) -> bpy.types.Object:
     """Decode the rig's current pose at the preview resolution, now. -> the preview object"""
     rigger, rig = api.load_rig(root)
-    mesh = rigger.repose(rig, api.read_pose(root), resolution=scene.canor.preview_resolution, draws=PREVIEW_DRAWS)
+    mesh = rigger.repose(rig, api.read_pose(root), resolution=scene.canor.preview_resolution,
+                          draws=PREVIEW_DRAWS, fit=PREVIEW_FIT)
     _show(root, np.asarray(mesh.vertices), np.asarray(mesh.faces))
     return _preview_object(root)
 

@@ -80,6 +80,12 @@ MESH_SLOPE = 32.0
 # then moved along its edge to the field's own crossing by MESH_EDGE_STEPS regula falsi steps
 # (``meshing.refine_on_edges``), one query a vertex a step.
 MESH_EDGE_STEPS = 2
+# The lattice is fitted to the decoded shape: ``resolution`` cells across the smallest cube about
+# the origin that holds its surface (``meshing.fitted_bound``, found on a lattice half as fine),
+# not across the decoder's whole cube, most of which is room for poses. A decoded Stag fills a
+# cube of half-side about 0.54 of the 0.75, so its cells are 1.4 times finer for about 1.6 x the
+# queries (docs/experiments/2026-12-18-fitted-lattice.md).
+MESH_FIT = True
 # With a reach (normalized units), a pose read from a shape (``Rigger.pose_of``) turns each blob
 # by the rotation that carries the centres around it (a Gaussian of that reach) onto where they
 # were read (``deform.centre_turns``), not by the network's rotation head: on a body lying on its
@@ -623,7 +629,8 @@ class Rigger:
     @torch.no_grad()
     def repose(self, rig: Rig, pose: Pose | None = None, resolution: int = 128,
                method: str = "coarse_to_fine", bound: float | None = None, draws: int | None = None,
-               slope: float | None = MESH_SLOPE, edge_steps: int = MESH_EDGE_STEPS) -> trimesh.Trimesh:
+               slope: float | None = MESH_SLOPE, edge_steps: int = MESH_EDGE_STEPS,
+               fit: bool = MESH_FIT) -> trimesh.Trimesh:
         """The rig's shape in a new pose, as a marching-cubes mesh in object space.
 
         ``bound`` (normalized units, default the decoder's half-extent) is the half-side of
@@ -632,10 +639,11 @@ class Rigger:
         assumes (see ``MESH_SLOPE``); None: refine where coarse samples disagree only (faster,
         but a part thinner than a coarse cell can be lost). ``edge_steps``: root-finding steps
         that move each vertex along its lattice edge onto the field's level (``MESH_EDGE_STEPS``;
-        0: where marching cubes' linear interpolation puts it).
+        0: where marching cubes' linear interpolation puts it). ``fit``: ``resolution`` cells
+        across the decoded shape's own cube within that one (``MESH_FIT``), not across all of it.
         """
         mesh, _ = extract_mesh(self.field(self.decode(rig, pose, draws)), resolution, bound or self.cfg.half_extent,
-                               method, lipschitz=slope, edge_steps=edge_steps)
+                               method, lipschitz=slope, edge_steps=edge_steps, fit=fit)
         mesh.vertices = rig.normalization.to_object(mesh.vertices)
         return mesh
 

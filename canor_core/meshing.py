@@ -77,6 +77,41 @@ def crossing_cells(values: torch.Tensor) -> torch.Tensor:
     return (any_in != all_in)[0, 0]
 
 
+def surface_cells(values: torch.Tensor, bound: float, lipschitz: float | None = None) -> torch.Tensor:
+    """The cells of a lattice over [-bound, bound]³ the surface may pass through: those whose
+    corners disagree and, with ``lipschitz`` (a bound on the field's slope), those with a corner
+    closer to the level than that slope allows the surface to be across the cell.
+    Shapes: logits (r+1, r+1, r+1) -> (r, r, r) bool"""
+    cells = crossing_cells(values)
+    if lipschitz is not None:
+        r = values.shape[0] - 1
+        closest = -F.max_pool3d(-(values - LEVEL).abs()[None, None], 2, stride=1)[0, 0]
+        cells |= closest < lipschitz * math.sqrt(3) * (2.0 * bound / r)
+    return cells
+
+
+def fitted_bound(field: Field, res: int, bound: float, lipschitz: float | None = None,
+                 chunk: int = 65536) -> tuple[float, int]:
+    """The half-side of the smallest cube about the origin, within [-bound, bound]³, that holds
+    every cell the surface may pass through (``surface_cells``) of a lattice half as fine over
+    [-bound, bound]³ (itself coarse-to-fine), with two cells of a ``res`` lattice to spare at
+    each face. ``bound`` when no cell holds the surface, or below 16 cells. -> (half-side,
+    queries made: about a quarter of a ``res`` lattice's, the surface being a 2-D set)
+
+    A ``res`` lattice over that cube spends its cells on the shape, not on the empty room the
+    decoder's cube keeps for poses: a decoded Stag at rest fills a cube of half-side 0.54 of
+    the 0.75 half-extent, so its cells come out 1.4 times finer."""
+    _check_resolution(res)
+    if res < 16:
+        return bound, 0
+    half = coarse_to_fine_lattice(field, res // 2, bound, chunk=chunk, lipschitz=lipschitz)
+    cells = surface_cells(torch.from_numpy(half.values), bound, lipschitz).nonzero()  # (N, 3)
+    if not cells.shape[0]:
+        return bound, half.n_queries
+    corners = _points_of(torch.stack([cells.min(0).values, cells.max(0).values + 1]), res // 2, bound)  # (2, 3)
+    return min(bound, float(corners.abs().max()) * res / (res - 4)), half.n_queries
+
+
 def _default_coarse(res: int) -> int:
     r = res
     while r % 2 == 0 and r // 2 >= 8 and r > res // 4:
@@ -104,11 +139,7 @@ def coarse_to_fine_lattice(field: Field, res: int, bound: float, coarse_res: int
     exact = torch.ones_like(values, dtype=torch.bool)
     n_queries = dense.n_queries
     while r < res:
-        crossing = crossing_cells(values)[None, None]  # (1, 1, r, r, r): cells the surface passes through
-        if lipschitz is not None:  # cells the surface may pass through between their corners
-            closest = -F.max_pool3d(-(values - LEVEL).abs()[None, None], 2, stride=1)
-            crossing |= closest < lipschitz * math.sqrt(3) * (2.0 * bound / r)
-        crossing = crossing.float()
+        crossing = surface_cells(values, bound, lipschitz)[None, None].float()  # (1, 1, r, r, r)
         marked = F.max_pool3d(crossing, 3, stride=1, padding=1)  # dilate by one cell
         # Fine points covered by a marked cell (cell i covers fine points 2i .. 2i+2).
         marked_up = F.interpolate(marked, scale_factor=2, mode="nearest")  # (1, 1, 2r, 2r, 2r)
@@ -216,17 +247,22 @@ def refine_on_edges(field: Field, values: np.ndarray, verts: np.ndarray, bound: 
 
 def extract_mesh(field: Field, res: int = 128, bound: float = 1.0, method: str = "coarse_to_fine",
                  chunk: int = 65536, lipschitz: float | None = None,
-                 edge_steps: int = 0) -> tuple[trimesh.Trimesh, int]:
+                 edge_steps: int = 0, fit: bool = False) -> tuple[trimesh.Trimesh, int]:
     """Mesh of a field's 0.5 level over [-bound, bound]³; returns (mesh, queries made).
-    ``lipschitz``: as for ``coarse_to_fine_lattice`` (ignored by the dense method).
-    ``edge_steps``: as for ``lattice_to_mesh`` (each step queries the field once per vertex)."""
+    ``lipschitz``: as for ``coarse_to_fine_lattice`` (the dense method only uses it for ``fit``).
+    ``edge_steps``: as for ``lattice_to_mesh`` (each step queries the field once per vertex).
+    ``fit``: mesh the smallest cube about the origin that holds the surface (``fitted_bound``),
+    ``res`` cells across it, instead of the whole of [-bound, bound]³."""
+    if method not in ("coarse_to_fine", "dense"):
+        raise InputError(f"meshing method must be 'coarse_to_fine' or 'dense', got {method!r}")
+    fit_queries = 0
+    if fit:
+        bound, fit_queries = fitted_bound(field, res, bound, lipschitz, chunk)
     if method == "coarse_to_fine":
         lattice = coarse_to_fine_lattice(field, res, bound, chunk=chunk, lipschitz=lipschitz)
-    elif method == "dense":
-        lattice = dense_lattice(field, res, bound, chunk)
     else:
-        raise InputError(f"meshing method must be 'coarse_to_fine' or 'dense', got {method!r}")
-    queried = [lattice.n_queries]
+        lattice = dense_lattice(field, res, bound, chunk)
+    queried = [fit_queries + lattice.n_queries]
 
     def counted(points: torch.Tensor) -> torch.Tensor:
         queried[0] += points.shape[0]

@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from canor_core import InputError
-from canor_core.meshing import coarse_to_fine_lattice, dense_lattice, extract_mesh, lattice_to_mesh
-from canor_core.shapes import sphere_sdf, toy_quadruped_sdf
+from canor_core.meshing import coarse_to_fine_lattice, dense_lattice, extract_mesh, fitted_bound, lattice_to_mesh
+from canor_core.shapes import capsule_sdf, sphere_sdf, toy_quadruped_sdf
 
 
 def sphere_logits(radius=0.5, center=(0.1, -0.05, 0.0)):
@@ -137,3 +137,43 @@ def test_edge_steps_leave_a_trilinear_fields_mesh_where_it_is():
     inside = (np.abs(plain.vertices * 8 - np.round(plain.vertices * 8)) > 1e-6).sum(1) > 1
     assert inside.sum() > 10  # the case this test is about
     assert np.abs(refined.vertices - plain.vertices).max() < 1e-5 * 0.125
+
+
+@pytest.mark.parametrize("method", ["dense", "coarse_to_fine"])
+def test_a_fitted_lattice_spends_its_cells_on_the_shape(method):
+    # A sphere of radius 0.3 in the [-1, 1]³ cube: the fitted cube's cells are about 1.7 times finer,
+    # so the vertices lie closer to the true surface, and the mesh stays closed.
+    center = np.array([0.1, -0.05, 0.0])
+    field = sphere_logits(0.3, center)
+    whole, q_whole = extract_mesh(field, res=64, bound=1.0, method=method, lipschitz=20.0)
+    fitted, q_fitted = extract_mesh(field, res=64, bound=1.0, method=method, lipschitz=20.0, fit=True)
+    half_side, q_fit = fitted_bound(field, 64, 1.0, lipschitz=20.0)
+    assert 0.4 + 2 * (2 * 0.4 / 64) < half_side < 0.65  # the sphere reaches 0.4 (x); two cells to spare
+    assert np.abs(fitted.vertices).max() < half_side - 1.5 * (2 * half_side / 64)
+    assert fitted.is_watertight and fitted.volume > 0
+    error = [np.abs(np.linalg.norm(m.vertices - center, axis=1) - 0.3).max() for m in (whole, fitted)]
+    assert error[1] < 0.6 * error[0]
+    assert q_fit > 0 and q_fitted > q_fit
+
+
+def test_a_fitted_lattice_keeps_a_part_thinner_than_its_first_cells():
+    # A needle of radius 0.01 reaching x = 0.85 from a sphere: thinner than a cell of the half-fine
+    # lattice the fit is found on (0.0625 at 32³ over [-1, 1]³), so only the slope bound sees it.
+    a, b = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([0.85, 0.0, 0.0])
+
+    def field(p):
+        return -20.0 * torch.minimum(sphere_sdf(p, 0.25), capsule_sdf(p, a, b, 0.01))
+
+    half_side, _ = fitted_bound(field, 64, 1.0, lipschitz=20.0)
+    assert 0.86 < half_side <= 1.0
+    mesh, _ = extract_mesh(field, res=64, bound=1.0, lipschitz=20.0, fit=True)
+    assert mesh.vertices[:, 0].max() > 0.84
+
+
+def test_a_fitted_lattice_falls_back_to_the_whole_cube():
+    inside_everywhere = lambda p: torch.ones(p.shape[0])  # noqa: E731
+    assert fitted_bound(inside_everywhere, 32, 0.75)[0] == 0.75  # no cell holds a surface
+    assert fitted_bound(sphere_logits(0.9, (0.0, 0.0, 0.0)), 32, 0.75)[0] == 0.75  # the shape fills it
+    assert fitted_bound(sphere_logits(), 8, 0.75) == (0.75, 0)  # too coarse to fit
+    empty, _ = extract_mesh(lambda p: -torch.ones(p.shape[0]), res=16, bound=1.0, fit=True)
+    assert len(empty.vertices) == 0

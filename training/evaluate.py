@@ -30,7 +30,7 @@ import trimesh
 
 from canor_core import Rigger
 from canor_core.deform import blob_skinning
-from canor_core.inference import MESH_EDGE_STEPS, MESH_SLOPE, Normalization, surface_samples
+from canor_core.inference import MESH_EDGE_STEPS, MESH_FIT, MESH_SLOPE, Normalization, surface_samples
 
 from .data import SampleSpec, sdf_frame_mesh
 from .geometry import nearest_parts, winding_inside
@@ -298,9 +298,9 @@ def _fold_fraction(mesh: trimesh.Trimesh, reference: trimesh.Trimesh) -> float:
 
 
 def mesh_options(meshing: dict | None = None) -> dict:
-    """``Rigger.repose``'s meshing options: the add-on's (``MESH_SLOPE``, ``MESH_EDGE_STEPS``),
-    with those of ``meshing`` instead where given."""
-    return {"slope": MESH_SLOPE, "edge_steps": MESH_EDGE_STEPS} | (meshing or {})
+    """``Rigger.repose``'s meshing options: the add-on's (``MESH_SLOPE``, ``MESH_EDGE_STEPS``,
+    ``MESH_FIT``), with those of ``meshing`` instead where given."""
+    return {"slope": MESH_SLOPE, "edge_steps": MESH_EDGE_STEPS, "fit": MESH_FIT} | (meshing or {})
 
 
 def evaluate(rigger: Rigger, sequences: list[EvalSequence], max_targets: int | None = None, resolution: int = 128,
@@ -326,7 +326,7 @@ def protocol(rigger: Rigger, max_targets: int | None, resolution: int, meshing: 
     return {"source": "frame 0", "targets": targets,
             "iou_points": IOU_POINTS, "iou_box": IOU_BOX, "chamfer_points": CHAMFER_POINTS,
             "mesh_resolution": resolution, "mesh_slope": meshing["slope"],
-            "mesh_edge_steps": meshing["edge_steps"], "support": rigger.support,
+            "mesh_edge_steps": meshing["edge_steps"], "mesh_fit": meshing["fit"], "support": rigger.support,
             "blob_draws": rigger.draws,
             **({"centre_turns": rigger.turns} if rigger.turns is not None else {}),
             **({"field_draws": fields} if fields > 1 else {})}

@@ -422,7 +422,8 @@ def reevaluate(models_dir: Path, name: str, n_sequences: int = 2, log=print) -> 
                          draws=measured.get("blob_draws", 1), turns=measured.get("centre_turns"),
                          field_draws=measured.get("field_draws", 1))
     sequences = run_test_sequences(rigger.metadata["train_config"], log=log, limit=n_sequences)
-    meshing = {"slope": measured.get("mesh_slope"), "edge_steps": measured.get("mesh_edge_steps", 0)}
+    meshing = {"slope": measured.get("mesh_slope"), "edge_steps": measured.get("mesh_edge_steps", 0),
+               "fit": measured.get("mesh_fit", False)}
     fresh = evaluate(rigger, sequences, card["max_targets"], card["resolution"], log=log,
                      meshing=meshing)["sequences"]
     return {k: card["evaluation"]["sequences"][k] for k in fresh}, fresh
