@@ -48,11 +48,15 @@ def _show(root: bpy.types.Object, vertices: np.ndarray, faces: np.ndarray) -> No
     api.fill_mesh(_preview_object(root).data, vertices, faces)
 
 
+def _decode(rigger, rig, pose, resolution: int):
+    """The preview's mesh of a pose: what both the button and the worker thread show."""
+    return rigger.repose(rig, pose, resolution=resolution, draws=PREVIEW_DRAWS, fit=PREVIEW_FIT)
+
+
 def update(scene: bpy.types.Scene, root: bpy.types.Object) -> bpy.types.Object:
     """Decode the rig's current pose at the preview resolution, now. -> the preview object"""
     rigger, rig = api.load_rig(root)
-    mesh = rigger.repose(rig, api.read_pose(root), resolution=scene.canor.preview_resolution,
-                          draws=PREVIEW_DRAWS, fit=PREVIEW_FIT)
+    mesh = _decode(rigger, rig, api.read_pose(root), scene.canor.preview_resolution)
     _show(root, np.asarray(mesh.vertices), np.asarray(mesh.faces))
     return _preview_object(root)
 
@@ -101,7 +105,7 @@ def _tick() -> float | None:
 
     def work():
         try:
-            mesh = rigger.repose(rig, pose, resolution=res, draws=PREVIEW_DRAWS)
+            mesh = _decode(rigger, rig, pose, res)
         except CanorError as exc:  # shown on the main thread; the preview keeps its last mesh
             job["error"] = str(exc)
             return

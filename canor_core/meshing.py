@@ -91,22 +91,32 @@ def surface_cells(values: torch.Tensor, bound: float, lipschitz: float | None = 
 
 
 def fitted_bound(field: Field, res: int, bound: float, lipschitz: float | None = None,
-                 chunk: int = 65536) -> tuple[float, int]:
+                 chunk: int = 65536, dense: bool = False) -> tuple[float, int]:
     """The half-side of the smallest cube about the origin, within [-bound, bound]³, that holds
     every cell the surface may pass through (``surface_cells``) of a lattice half as fine over
-    [-bound, bound]³ (itself coarse-to-fine), with two cells of a ``res`` lattice to spare at
-    each face. ``bound`` when no cell holds the surface, or below 16 cells. -> (half-side,
-    queries made: about a quarter of a ``res`` lattice's, the surface being a 2-D set)
+    [-bound, bound]³ (coarse-to-fine; ``dense``: every point), with two cells of a ``res``
+    lattice to spare at each face. -> (half-side, queries made: for coarse-to-fine about a
+    quarter of a ``res`` lattice's, the surface being a 2-D set)
+
+    ``bound`` itself when no cell holds the surface, when the half-fine lattice is inside
+    anywhere on its faces (the shape is cut by the cube: only the whole cube caps it where it
+    did), and below 16 cells.
 
     A ``res`` lattice over that cube spends its cells on the shape, not on the empty room the
     decoder's cube keeps for poses: a decoded Stag at rest fills a cube of half-side 0.54 of
-    the 0.75 half-extent, so its cells come out 1.4 times finer."""
+    the 0.75 half-extent, so its cells come out 1.4 times finer. Nothing is lost as long as the
+    field keeps to ``lipschitz``; without it, a part that the half-fine lattice's sign changes
+    miss lies outside the cube."""
     _check_resolution(res)
     if res < 16:
         return bound, 0
-    half = coarse_to_fine_lattice(field, res // 2, bound, chunk=chunk, lipschitz=lipschitz)
-    cells = surface_cells(torch.from_numpy(half.values), bound, lipschitz).nonzero()  # (N, 3)
-    if not cells.shape[0]:
+    half = (dense_lattice(field, res // 2, bound, chunk) if dense
+            else coarse_to_fine_lattice(field, res // 2, bound, chunk=chunk, lipschitz=lipschitz))
+    values = torch.from_numpy(half.values)
+    faces = torch.ones_like(values, dtype=torch.bool)
+    faces[1:-1, 1:-1, 1:-1] = False
+    cells = surface_cells(values, bound, lipschitz).nonzero()  # (N, 3)
+    if not cells.shape[0] or bool((values[faces] > LEVEL).any()):
         return bound, half.n_queries
     corners = _points_of(torch.stack([cells.min(0).values, cells.max(0).values + 1]), res // 2, bound)  # (2, 3)
     return min(bound, float(corners.abs().max()) * res / (res - 4)), half.n_queries
@@ -251,13 +261,13 @@ def extract_mesh(field: Field, res: int = 128, bound: float = 1.0, method: str =
     """Mesh of a field's 0.5 level over [-bound, bound]³; returns (mesh, queries made).
     ``lipschitz``: as for ``coarse_to_fine_lattice`` (the dense method only uses it for ``fit``).
     ``edge_steps``: as for ``lattice_to_mesh`` (each step queries the field once per vertex).
-    ``fit``: mesh the smallest cube about the origin that holds the surface (``fitted_bound``),
-    ``res`` cells across it, instead of the whole of [-bound, bound]³."""
+    ``fit``: mesh the smallest cube about the origin that holds the surface (``fitted_bound``,
+    found by the same method), ``res`` cells across it, instead of the whole of [-bound, bound]³."""
     if method not in ("coarse_to_fine", "dense"):
         raise InputError(f"meshing method must be 'coarse_to_fine' or 'dense', got {method!r}")
     fit_queries = 0
     if fit:
-        bound, fit_queries = fitted_bound(field, res, bound, lipschitz, chunk)
+        bound, fit_queries = fitted_bound(field, res, bound, lipschitz, chunk, dense=method == "dense")
     if method == "coarse_to_fine":
         lattice = coarse_to_fine_lattice(field, res, bound, chunk=chunk, lipschitz=lipschitz)
     else:

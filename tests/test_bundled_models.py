@@ -108,10 +108,17 @@ def test_scaling_a_blob_grows_its_part_and_keeps_the_rest_of_the_shape():
 def test_decoded_mesh_keeps_the_parts_thinner_than_a_coarse_cell():
     """Coarse-to-fine meshing of a decoded shape (``Rigger.repose``) gives the mesh of the dense
     lattice on the unseen Stag, whose legs and antlers are thinner than a coarse cell (64³ from
-    16³, cells of 0.094); refining only where coarse samples disagree loses parts of them."""
+    16³, cells of 0.094); refining only where coarse samples disagree loses parts of them.
+    On the lattice fitted to the shape (``MESH_FIT``, cells of 0.081 here) the slope bound is not
+    strict: one of the 3,428 vertices came from a corner coarse-to-fine interpolated."""
     rigger = canor_core.load("animals", field_draws=1)
     rig = rigger.rig(trimesh.load(MODELS_DIR / "animals.sample.ply", process=False))
-    dense = rigger.repose(rig, resolution=64, method="dense")
-    fine = rigger.repose(rig, resolution=64)
+    dense = rigger.repose(rig, resolution=64, method="dense", fit=False)
+    fine = rigger.repose(rig, resolution=64, fit=False)
     assert np.array_equal(fine.faces, dense.faces) and np.array_equal(fine.vertices, dense.vertices)
-    assert len(rigger.repose(rig, resolution=64, slope=None).faces) < 0.99 * len(dense.faces)  # sign changes
+    assert len(rigger.repose(rig, resolution=64, slope=None, fit=False).faces) < 0.99 * len(dense.faces)  # sign changes
+    dense, fine = rigger.repose(rig, resolution=64, method="dense"), rigger.repose(rig, resolution=64)
+    assert np.array_equal(fine.faces, dense.faces)
+    off = np.linalg.norm(fine.vertices - dense.vertices, axis=1)
+    cell = 2 * rig.normalization.extent * rigger.cfg.half_extent / 64
+    assert (off > 0).mean() < 1e-3 and off.max() < cell, (int((off > 0).sum()), off.max() / cell)

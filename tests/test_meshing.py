@@ -141,39 +141,47 @@ def test_edge_steps_leave_a_trilinear_fields_mesh_where_it_is():
 
 @pytest.mark.parametrize("method", ["dense", "coarse_to_fine"])
 def test_a_fitted_lattice_spends_its_cells_on_the_shape(method):
-    # A sphere of radius 0.3 in the [-1, 1]³ cube: the fitted cube's cells are about 1.7 times finer,
-    # so the vertices lie closer to the true surface, and the mesh stays closed.
-    center = np.array([0.1, -0.05, 0.0])
+    # A sphere of radius 0.3 reaching x = -0.6 in the [-1, 1]³ cube. The surface's cells of the
+    # 32³ lattice reach out to x = -0.625, so the fitted cube's half-side is 0.625 plus two cells of
+    # 64 across it: its cells are 1.5 times finer, the vertices lie closer to the true surface, and
+    # the mesh stays closed.
+    center = np.array([-0.3, 0.1, 0.05])
     field = sphere_logits(0.3, center)
-    whole, q_whole = extract_mesh(field, res=64, bound=1.0, method=method, lipschitz=20.0)
-    fitted, q_fitted = extract_mesh(field, res=64, bound=1.0, method=method, lipschitz=20.0, fit=True)
-    half_side, q_fit = fitted_bound(field, 64, 1.0, lipschitz=20.0)
-    assert 0.4 + 2 * (2 * 0.4 / 64) < half_side < 0.65  # the sphere reaches 0.4 (x); two cells to spare
+    half_side, q_fit = fitted_bound(field, 64, 1.0, dense=method == "dense")
+    assert half_side == pytest.approx(0.625 * 64 / 60)
+    whole, _ = extract_mesh(field, res=64, bound=1.0, method=method)
+    fitted, q_fitted = extract_mesh(field, res=64, bound=1.0, method=method, fit=True)
+    lattice = (dense_lattice(field, 64, half_side) if method == "dense"
+               else coarse_to_fine_lattice(field, 64, half_side))
+    assert q_fitted == q_fit + lattice.n_queries and q_fit == (33 ** 3 if method == "dense" else q_fit) > 0
     assert np.abs(fitted.vertices).max() < half_side - 1.5 * (2 * half_side / 64)
     assert fitted.is_watertight and fitted.volume > 0
     error = [np.abs(np.linalg.norm(m.vertices - center, axis=1) - 0.3).max() for m in (whole, fitted)]
-    assert error[1] < 0.6 * error[0]
-    assert q_fit > 0 and q_fitted > q_fit
+    assert error[1] < 0.75 * error[0]
 
 
 def test_a_fitted_lattice_keeps_a_part_thinner_than_its_first_cells():
-    # A needle of radius 0.01 reaching x = 0.85 from a sphere: thinner than a cell of the half-fine
-    # lattice the fit is found on (0.0625 at 32³ over [-1, 1]³), so only the slope bound sees it.
-    a, b = torch.tensor([0.0, 0.0, 0.0]), torch.tensor([0.85, 0.0, 0.0])
+    # A needle of radius 0.02 reaching x = 0.7 from a sphere, its axis 0.025 off the lattice's lines:
+    # thinner than a cell of the lattice the fit is found on (0.0625 at 32³ over [-1, 1]³), so only
+    # the slope bound sees it there; sign changes alone fit a cube that cuts it off.
+    a, b = torch.tensor([0.0, 0.013, -0.021]), torch.tensor([0.7, 0.013, -0.021])
 
     def field(p):
-        return -20.0 * torch.minimum(sphere_sdf(p, 0.25), capsule_sdf(p, a, b, 0.01))
+        return -20.0 * torch.minimum(sphere_sdf(p, 0.25), capsule_sdf(p, a, b, 0.02))
 
     half_side, _ = fitted_bound(field, 64, 1.0, lipschitz=20.0)
-    assert 0.86 < half_side <= 1.0
+    assert 0.7 + 2 * (2 * 0.7 / 64) < half_side < 1.0
     mesh, _ = extract_mesh(field, res=64, bound=1.0, lipschitz=20.0, fit=True)
-    assert mesh.vertices[:, 0].max() > 0.84
+    assert mesh.vertices[:, 0].max() > 0.69
+    assert fitted_bound(field, 64, 1.0)[0] < 0.5
 
 
 def test_a_fitted_lattice_falls_back_to_the_whole_cube():
     inside_everywhere = lambda p: torch.ones(p.shape[0])  # noqa: E731
     assert fitted_bound(inside_everywhere, 32, 0.75)[0] == 0.75  # no cell holds a surface
     assert fitted_bound(sphere_logits(0.9, (0.0, 0.0, 0.0)), 32, 0.75)[0] == 0.75  # the shape fills it
+    # Inside everywhere but a ball: the shape reaches the cube's faces, where only the whole cube caps it.
+    assert fitted_bound(lambda p: -sphere_logits(0.2, (0.0, 0.0, 0.0))(p), 32, 0.75)[0] == 0.75
     assert fitted_bound(sphere_logits(), 8, 0.75) == (0.75, 0)  # too coarse to fit
     empty, _ = extract_mesh(lambda p: -torch.ones(p.shape[0]), res=16, bound=1.0, fit=True)
     assert len(empty.vertices) == 0
