@@ -17,6 +17,8 @@ variant is then run against that lattice (the same points, looked up), so the co
 the queries it makes (share of the dense lattice's) and the cells the surface crosses on the dense
 lattice that it misses (their corners are not all exact, so marching cubes misplaces or drops the
 surface there). ``canor_core.inference.MESH_SLOPE`` is the bound the add-on and the cards use.
+The lattice spans the decoder's whole cube; ``--fit``: the cube fitted to the decoded shape, as
+``Rigger.repose`` meshes it (``MESH_FIT``).
 
 ``--preview``: instead, the live preview's cost: ``Rigger.repose`` of each model's bundled sample
 at rest, at the preview's resolution and draws, with sign changes only, with ``MESH_SLOPE``, with
@@ -40,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
 from canor_core.inference import MESH_EDGE_STEPS, MESH_SLOPE  # noqa: E402
-from canor_core.meshing import coarse_to_fine_lattice, crossing_cells, dense_lattice  # noqa: E402
+from canor_core.meshing import coarse_to_fine_lattice, crossing_cells, dense_lattice, fitted_bound  # noqa: E402
 from training.evaluate import card_test_clips, target_frames  # noqa: E402
 
 
@@ -102,6 +104,7 @@ def main() -> None:
     parser.add_argument("--slopes", type=float, nargs="+", default=[8.0, 16.0, MESH_SLOPE, 48.0])
     parser.add_argument("--draws", type=int, default=None, help="field draws (default: the Rigger's)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--fit", action="store_true", help="the lattice fitted to the decoded shape (MESH_FIT)")
     parser.add_argument("--preview", action="store_true", help="time the live preview instead")
     parser.add_argument("--bake", action="store_true", help="time the remesh bake's repose instead")
     parser.add_argument("--repeats", type=int, default=4)
@@ -125,9 +128,13 @@ def main() -> None:
         bound = rigger.cfg.half_extent
         t0 = time.perf_counter()
         with torch.no_grad():
-            dense = dense_lattice(rigger.field(rigger.decode(rig, pose, args.draws)), args.resolution, bound)
+            decoded = rigger.field(rigger.decode(rig, pose, args.draws))
+            if args.fit:  # the lattice Rigger.repose meshes (MESH_FIT)
+                bound = fitted_bound(decoded, args.resolution, bound, MESH_SLOPE)[0]
+            dense = dense_lattice(decoded, args.resolution, bound)
         truth = crossing_cells(torch.from_numpy(dense.values)).numpy()
-        print(f"\n{model} {seq.name} frame {target}: {truth.sum()} surface cells, logits "
+        print(f"\n{model} {seq.name} frame {target}, cube of half-side {bound:.4f}: {truth.sum()} surface cells, "
+              f"logits "
               f"{dense.values.min():.1f} .. {dense.values.max():.1f} (dense lattice {time.perf_counter() - t0:.0f} s)")
         field = lookup_field(dense.values, bound)
         for slope in [None, *args.slopes]:

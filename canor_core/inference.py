@@ -83,8 +83,8 @@ MESH_EDGE_STEPS = 2
 # The lattice is fitted to the decoded shape: ``resolution`` cells across the smallest cube about
 # the origin that holds its surface (``meshing.fitted_bound``, found on a lattice half as fine),
 # not across the decoder's whole cube, most of which is room for poses. A decoded Stag fills a
-# cube of half-side about 0.54 of the 0.75, so its cells are 1.4 times finer for about 1.6 x the
-# queries (docs/experiments/2026-12-18-fitted-lattice.md).
+# cube of half-side about 0.56 of the 0.75, so its cells are 1.35 times finer, for 1.5 x the time
+# of a 128³ remesh (docs/experiments/2026-12-18-fitted-lattice.md).
 MESH_FIT = True
 # With a reach (normalized units), a pose read from a shape (``Rigger.pose_of``) turns each blob
 # by the rotation that carries the centres around it (a Gaussian of that reach) onto where they

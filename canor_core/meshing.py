@@ -103,8 +103,8 @@ def fitted_bound(field: Field, res: int, bound: float, lipschitz: float | None =
     did), and below 16 cells.
 
     A ``res`` lattice over that cube spends its cells on the shape, not on the empty room the
-    decoder's cube keeps for poses: a decoded Stag at rest fills a cube of half-side 0.54 of
-    the 0.75 half-extent, so its cells come out 1.4 times finer. Nothing is lost as long as the
+    decoder's cube keeps for poses: a decoded Stag at rest at 128³ fills a cube of half-side 0.56
+    of the 0.75 half-extent, so its cells come out 1.35 times finer. Nothing is lost as long as the
     field keeps to ``lipschitz``; without it, a part that the half-fine lattice's sign changes
     miss lies outside the cube."""
     _check_resolution(res)
