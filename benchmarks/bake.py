@@ -15,8 +15,8 @@ conversion itself is not timed). Compare the ratios within one run.
 
 A bake's one-time setup (loading the rig, the tracker's weights and edge structure, the
 decoded rest surface) is reported apart from the per-frame cost: "s / frame" is the median
-time between two frames of a bake (``api.bake_steps``), "setup" the rest of the first frame
-plus writing the cache after the last.
+time between two frames of a bake (``api.bake_steps``; a neural remesh's two passes, fitting the
+lattice and meshing, summed), "setup" the rest of the run, writing the cache included.
 """
 
 from __future__ import annotations
@@ -76,17 +76,20 @@ def main(argv=None) -> int:
           f"({sum(p.numel() for p in rigger.model.parameters()):,} parameters); {torch.get_num_threads()} threads")
 
     def per_frame(fn) -> tuple[float, float]:
-        """-> (median seconds between frames, setup: the first frame's excess over it)."""
+        """-> (seconds a frame: the median time between two steps of each of the bake's phases,
+        summed over its phases; setup: the rest of the run, writing the cache included)."""
         for _ in fn():  # warm-up (model load, first-call allocations)
             pass
-        stamps = [time.perf_counter()]
-        for _ in fn():
-            stamps.append(time.perf_counter())
-        stamps.append(time.perf_counter())  # after the last frame: writing the cache
-        steps = np.diff(stamps)
-        frames, finish = steps[:-1], steps[-1]
-        median = float(np.median(frames[1:])) if len(frames) > 1 else float(frames[0])
-        return median, float(frames[0] - median + finish)
+        start = time.perf_counter()
+        stamps: dict[str, list[float]] = {}
+        for step in fn():
+            stamps.setdefault(getattr(step, "phase", api.FRAMES), []).append(time.perf_counter())
+        total = time.perf_counter() - start  # after the last frame: writing the cache
+        frame = 0.0
+        for times in stamps.values():
+            steps = np.diff(times)
+            frame += float(np.median(steps)) if len(steps) else total
+        return frame, total - args.frames * frame
 
     def bake(mode: str):
         return lambda: api.bake_steps(scene, root, 1, args.frames, mode, args.resolution)

@@ -20,6 +20,7 @@ import os
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import bpy
 import numpy as np
@@ -471,12 +472,41 @@ def _blend_path(path: Path) -> str:
     return str(path)
 
 
-def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int, frame_end: int,
-               mode: str = "KEEP", resolution: int = 128) -> Iterator[int]:
-    """The bake as a generator: yields after each decoded frame (the count so far), then
-    writes the cache atomically and wires it up. Closing it early writes nothing (cancel);
-    an error (one line naming the frame) leaves the previous cache as it was."""
+class BakeStep(NamedTuple):
+    """Where a bake stands (``bake_steps`` yields one after each frame): ``done`` of ``total``
+    frames of its ``phase``, ``FRAMES`` (tracked, or decoded and meshed) or, first in a neural
+    remesh, ``FITTING`` (each frame's decoded shape measured for the one lattice they share)."""
+    phase: str
+    done: int
+    total: int
+
+
+FRAMES, FITTING = "frames", "fitting the lattice"
+
+
+@contextlib.contextmanager
+def _at_frame(scene: bpy.types.Scene, frame: int) -> Iterator[None]:
+    """Set the scene to ``frame``; an error in the block becomes one line naming it."""
     from canor_core import InputError
+
+    scene.frame_set(frame)
+    try:
+        yield
+    except (RigError, InputError) as exc:
+        raise RigError(f"frame {frame}: {exc}") from None
+
+
+def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int, frame_end: int,
+               mode: str = "KEEP", resolution: int = 128) -> Iterator[BakeStep]:
+    """The bake as a generator: yields a ``BakeStep`` after each frame, then writes the cache
+    atomically and wires it up. Closing it early writes nothing (cancel); an error (one line
+    naming the frame) leaves the previous cache as it was.
+
+    A neural remesh meshes every frame on one lattice (``Rigger.mesh_bound``: the largest of the
+    frames' fitted cubes, ``MESH_FIT``), found in a first pass over the frames: a lattice fitted
+    to each frame alone would re-cut the parts that do not move whenever others do, and they
+    would shimmer in playback."""
+    from canor_core.inference import MESH_FIT
 
     if frame_end < frame_start:
         raise RigError(f"frame range {frame_start}..{frame_end} is empty")
@@ -493,14 +523,25 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
         move = rigger.tracker(rig, verts, tris)
     current = scene.frame_current
     try:
-        for i, f in enumerate(frames):
-            scene.frame_set(f)
-            try:
-                pose = read_pose(root, blobs, update=False)
-                results.append(move(pose) if mode == "KEEP" else rigger.repose(rig, pose, resolution=resolution))
-            except (RigError, InputError) as exc:  # the previous cache stays as it was
-                raise RigError(f"frame {f}: {exc}") from None
-            yield i + 1
+        if mode == "KEEP":
+            for i, f in enumerate(frames):
+                with _at_frame(scene, f):
+                    results.append(move(read_pose(root, blobs, update=False)))
+                yield BakeStep(FRAMES, i + 1, len(frames))
+        else:
+            poses, bound = [], None
+            if MESH_FIT:
+                for i, f in enumerate(frames):
+                    with _at_frame(scene, f):
+                        poses.append(read_pose(root, blobs, update=False))
+                        fitted = rigger.mesh_bound(rig, poses[-1], resolution)
+                    bound = fitted if bound is None else max(bound, fitted)
+                    yield BakeStep(FITTING, i + 1, len(frames))
+            for i, f in enumerate(frames):
+                with _at_frame(scene, f):
+                    pose = poses[i] if poses else read_pose(root, blobs, update=False)
+                    results.append(rigger.repose(rig, pose, resolution=resolution, bound=bound, fit=False))
+                yield BakeStep(FRAMES, i + 1, len(frames))
     finally:
         scene.frame_set(current)
     if mode == "KEEP":
@@ -515,13 +556,18 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
 
 def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None = None,
          frame_end: int | None = None, mode: str = "KEEP", resolution: int = 128,
-         progress: Callable[[int], None] | None = None) -> Path:
-    """Bake synchronously (headless and scripts); prints progress. -> the cache file."""
+         progress: Callable[[BakeStep], None] | None = None) -> Path:
+    """Bake synchronously (headless and scripts); prints progress, each phase with its ETA
+    (or calls ``progress`` with each ``BakeStep``). -> the cache file."""
     frame_start = scene.frame_start if frame_start is None else frame_start
     frame_end = scene.frame_end if frame_end is None else frame_end
-    progress = progress or cache.Progress(f"baking '{root.name}' ({mode.lower()})", frame_end - frame_start + 1)
-    for done in bake_steps(scene, root, frame_start, frame_end, mode, resolution):
-        progress(done)
+    printers: dict[str, cache.Progress] = {}
+    for step in bake_steps(scene, root, frame_start, frame_end, mode, resolution):
+        if progress is not None:
+            progress(step)
+            continue
+        what = f"baking '{root.name}' ({mode.lower()})" + ("" if step.phase == FRAMES else f", {step.phase}")
+        printers.setdefault(step.phase, cache.Progress(what, step.total))(step.done)
     return cache_file(root, mode)
 
 

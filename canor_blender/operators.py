@@ -169,7 +169,7 @@ class CANOR_OT_bake(bpy.types.Operator):
         if event.type != "TIMER":
             return {"RUNNING_MODAL"}
         try:
-            done = next(self._steps)
+            step = next(self._steps)
         except StopIteration:
             self._finish(context)
             self.report({"INFO"}, f"CANOR: baked frames {self._range[0]}-{self._range[1]}")
@@ -177,9 +177,10 @@ class CANOR_OT_bake(bpy.types.Operator):
         except Exception as exc:  # noqa: BLE001
             self._finish(context)
             return _fail(self, exc)
-        context.window_manager.progress_update(done)
-        context.scene.canor.progress = int(100 * done / self._total)
-        context.workspace.status_text_set(f"CANOR bake: frame {done}/{self._total} (Esc to cancel)")
+        context.window_manager.progress_update(step.done)
+        context.scene.canor.progress = int(100 * step.done / step.total)
+        what = "frame" if step.phase == api.FRAMES else f"{step.phase}, frame"
+        context.workspace.status_text_set(f"CANOR bake: {what} {step.done}/{step.total} (Esc to cancel)")
         return {"RUNNING_MODAL"}
 
 

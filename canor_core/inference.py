@@ -26,7 +26,7 @@ from .checkpoint import load_checkpoint
 from .deform import SurfaceTracker, carry_points, centre_turns, skinning_weights
 from .errors import InputError
 from .geometry import nearest_distance, point_winding_number, quaternion_to_matrix
-from .meshing import extract_mesh
+from .meshing import extract_mesh, fitted_bound
 from .model import CanorModel
 
 MAX_INPUT_POINTS = 50_000_000  # vertices or points; more is not a mesh an artist rigs
@@ -646,6 +646,17 @@ class Rigger:
                                method, lipschitz=slope, edge_steps=edge_steps, fit=fit)
         mesh.vertices = rig.normalization.to_object(mesh.vertices)
         return mesh
+
+    @torch.no_grad()
+    def mesh_bound(self, rig: Rig, pose: Pose | None = None, resolution: int = 128,
+                   draws: int | None = None, slope: float | None = MESH_SLOPE) -> float:
+        """The half-side (normalized units) of the cube ``repose`` meshes a pose in with ``fit``:
+        the smallest about the origin that holds its decoded surface (``meshing.fitted_bound``).
+        A sequence meshed in the largest of its frames' (``repose(..., bound=..., fit=False)``)
+        keeps one lattice for all of them, so what does not move comes out as the same
+        triangles in every frame instead of re-cut by a cube that follows what moves."""
+        field = self.field(self.decode(rig, pose, draws))
+        return fitted_bound(field, resolution, self.cfg.half_extent, slope)[0]
 
     def tracker(self, rig: Rig, vertices: np.ndarray, faces: np.ndarray | None = None,
                 relative_to_rest: bool = True, draws: int | None = None,

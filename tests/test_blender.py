@@ -8,6 +8,8 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from mathutils import Vector  # noqa: E402
+
 import canor_blender  # noqa: E402
 from canor_blender import api, cache, preview  # noqa: E402
 from canor_core import save_checkpoint  # noqa: E402
@@ -311,11 +313,50 @@ def test_a_remesh_bake_of_a_still_range_plays_and_a_later_bake_updates_it(scene,
     assert moved[0] == still[0] and moved[1] != still[1]
 
 
+def test_a_remesh_bake_meshes_every_frame_on_one_lattice(tmp_path):
+    """The lattice is fitted to the whole bake (the largest of the frames' fitted cubes), not to
+    each frame: one fitted to each frame alone re-cuts the parts that stay still whenever a moving
+    part changes the shape's extent, and they shimmer in playback."""
+    import trimesh
+
+    from canor_core import bundled_models
+
+    if "animals" not in bundled_models():
+        pytest.skip("needs the bundled animals model")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    sample = trimesh.load(bundled_models()["animals"].with_suffix(".sample.ply"), process=False)
+    sc = bpy.context.scene
+    obj = api.new_mesh_object(sc.collection, "animal", sample.vertices, sample.faces)
+    sc.frame_start, sc.frame_end = 1, 3
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    root = api.rig_object(obj, "animals")
+    blobs = api.blobs_of(root)
+    far = max(blobs, key=lambda b: Vector(b.location).length)  # the part farthest out goes farther
+    move_blob(root, blobs.index(far), tuple(0.5 * np.asarray(far.location)))
+    rigger, rig = api.load_rig(root)
+    poses = []
+    for f in (1, 3):
+        sc.frame_set(f)
+        poses.append(api.read_pose(root, blobs, update=False))
+    bounds = [rigger.mesh_bound(rig, pose, 64) for pose in poses]
+    assert bounds[0] < bounds[1]  # the moved part reaches out of the rest pose's cube
+    shared = [rigger.repose(rig, pose, resolution=64, bound=bounds[1], fit=False) for pose in poses]
+    own = rigger.repose(rig, poses[0], resolution=64)  # frame 1 fitted alone
+    assert len(own.vertices) != len(shared[0].vertices)
+    steps = list(api.bake_steps(sc, root, 1, 3, "REMESH", 64))
+    assert [s.phase for s in steps] == [api.FITTING] * 3 + [api.FRAMES] * 3
+    remesh = next(c for c in root.children if c.canor.role == "REMESH")
+    for f, expected in zip((1, 3), shared, strict=True):
+        sc.frame_set(f)
+        baked = remesh.evaluated_get(bpy.context.evaluated_depsgraph_get()).data
+        assert len(baked.vertices) == len(expected.vertices) and len(baked.polygons) == len(expected.faces)
+
+
 def test_a_cancelled_bake_writes_nothing(scene, checkpoint, tmp_path):
     sc, obj = scene
     root = api.rig_object(obj, checkpoint)
     steps = api.bake_steps(sc, root, 1, 3)
-    assert next(steps) == 1
+    assert next(steps) == api.BakeStep(api.FRAMES, 1, 3)
     steps.close()
     assert list(tmp_path.iterdir()) == [tmp_path / "shot.blend"] and len(obj.modifiers) == 0
     assert sc.frame_current == 1
