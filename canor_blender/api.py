@@ -213,7 +213,9 @@ def _blob_color(k: int) -> tuple[float, float, float, float]:
 def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
                collection: bpy.types.Collection | None = None) -> bpy.types.Object:
     """Rig a mesh object: encode it and build the root and blob empties. The mesh's data is
-    not touched; the object gets a Child Of constraint so it follows the root. ``model``
+    not touched; the object gets a Child Of constraint so it follows the root, and the root
+    takes its place under its parent if it has one (``_take_parent``; ``remove_rig`` gives it
+    back). ``model``
     ``"AUTO"``: the bundled model whose decoded rest pose reproduces the mesh best
     (``models.rank_models``; every score is kept on the root, ``root["canor_model_scores"]``).
     The rig's fit to the mesh is kept as ``root["canor_fit"]`` (``models.fit_score``; below
@@ -231,6 +233,8 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
             fix += (" and " if fix else "") + "clear the armature parent (Alt P, keep transform)"
         raise RigError(f"'{obj.name}' is deformed by its {' and '.join(armatures)}: CANOR rigs the mesh's "
                        f"rest shape, and the armature would deform the bake again; {fix} first")
+    bpy.context.view_layer.update()  # the world matrices of objects a script just moved
+    _check_unsheared(obj)
     scores = None
     try:
         if model == models.AUTO:
@@ -249,7 +253,8 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     root.empty_display_type = "PLAIN_AXES"
     root.empty_display_size = 0.25 * rig.normalization.extent
     collection.objects.link(root)
-    root.matrix_world = obj.matrix_world.copy()
+    world = obj.matrix_world.copy()
+    root.matrix_world = world
     p = root.canor
     p.role, p.rig_id, p.source, p.model = "ROOT", uuid.uuid4().hex[:10], obj, model
     p.rig_json = json.dumps(rig.to_dict())
@@ -280,11 +285,64 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     for con in _follow_constraints(obj):
         obj.constraints.remove(con)
     _remove_cache_modifier(obj)
+    _take_parent(obj, root, world)
     follow = obj.constraints.new("CHILD_OF")
     follow.name = FOLLOW_CONSTRAINT
     follow.target = root
-    follow.inverse_matrix = root.matrix_world.inverted_safe()
+    follow.inverse_matrix = world.inverted_safe()
     return root
+
+
+_PARENT_LINK = ("parent_type", "parent_bone")
+
+
+def _take_parent(obj: bpy.types.Object, root: bpy.types.Object, world: Matrix) -> None:
+    """The root takes the mesh's place under its parent, if it has one, and the mesh follows the
+    parent through the root: the rig moves with whatever moved the mesh, and the mesh, which the
+    rig's Child Of constraint carries with the root, is not carried by its parent a second time.
+    The link is kept (``parent_json``) and given back by ``remove_rig``. ``world``: the mesh's
+    world matrix (the depsgraph's, current)."""
+    parent = obj.parent
+    if parent is None:
+        return
+    link = {name: getattr(obj, name) for name in _PARENT_LINK}
+    link["parent_vertices"] = list(obj.parent_vertices)
+    link["inverse"] = [list(row) for row in obj.matrix_parent_inverse]
+    link["basis"] = [list(row) for row in obj.matrix_basis]
+    obj.parent = None
+    obj.matrix_world = world
+    root.parent = parent
+    for name in _PARENT_LINK:
+        setattr(root, name, link[name])
+    root.parent_vertices = link["parent_vertices"]
+    root.matrix_parent_inverse, root.matrix_basis = Matrix(link["inverse"]), Matrix(link["basis"])
+    root.canor.parent_json = json.dumps(link)
+
+
+def _give_parent_back(root: bpy.types.Object, obj: bpy.types.Object) -> None:
+    """Undo ``_take_parent``: the mesh back under the root's parent, with its own link as it was."""
+    if not root.canor.parent_json:
+        return
+    link = json.loads(root.canor.parent_json)
+    if root.parent is None:  # the user took the rig off the parent: the mesh stays where it is
+        return
+    obj.parent = root.parent
+    for name in _PARENT_LINK:
+        setattr(obj, name, link[name])
+    obj.parent_vertices = link["parent_vertices"]
+    obj.matrix_parent_inverse, obj.matrix_basis = Matrix(link["inverse"]), Matrix(link["basis"])
+
+
+def _check_unsheared(obj: bpy.types.Object) -> None:
+    """A parented mesh gives its parent to the rig (``_take_parent``) and keeps its world
+    transform as its own, which a location, rotation and scale can hold only without shear."""
+    if obj.parent is None:
+        return
+    world = np.asarray(obj.matrix_world)
+    kept = np.asarray(Matrix.LocRotScale(*obj.matrix_world.decompose()))
+    if not np.allclose(kept, world, rtol=0.0, atol=1e-5 * max(1.0, float(np.abs(world).max()))):
+        raise RigError(f"'{obj.name}' is sheared by its parent '{obj.parent.name}' (a non-uniform scale above "
+                       "a rotation), which the rig cannot carry; apply the parents' scale first (Ctrl A)")
 
 
 def _remove_cache_modifier(obj: bpy.types.Object) -> None:
@@ -339,6 +397,7 @@ def remove_rig(root: bpy.types.Object) -> None:
         _remove_cache_modifier(source)
         for con in _follow_constraints(source, root):
             source.constraints.remove(con)
+        _give_parent_back(root, source)
     for child in list(root.children):
         data = child.data
         bpy.data.objects.remove(child)

@@ -8,7 +8,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from mathutils import Vector  # noqa: E402
+from mathutils import Euler, Matrix, Vector  # noqa: E402
 
 import canor_blender  # noqa: E402
 from canor_blender import api, cache, preview  # noqa: E402
@@ -251,6 +251,46 @@ def test_save_reload_and_bake_again_gives_the_same_cache(scene, checkpoint, tmp_
     again = api.bake(sc, root)
     assert again == first
     assert np.allclose(cache.read_pc2(again)[0], before, atol=1e-6)
+
+
+def test_a_parented_mesh_and_its_rig_move_with_the_parent_once(scene, checkpoint):
+    """A mesh under a parent (the node empties of a glTF or FBX import): the root takes its place
+    under the parent, so moving the parent moves the rig and the mesh together, the mesh once,
+    not once by its parent and again by the rig's constraint; removing the rig puts the mesh back
+    under its parent as it was. A parent that shears the mesh is refused, nothing changed."""
+    sc, obj = scene
+    node = bpy.data.objects.new("node", None)
+    sc.collection.objects.link(node)
+    node.matrix_world = Matrix.LocRotScale(Vector((0.5, -1.0, 2.0)), Euler((0.3, 0.2, 1.0)).to_quaternion(),
+                                           Vector((2.0, 2.0, 2.0)))
+    obj.parent, obj.matrix_parent_inverse = node, Matrix.Translation((0.1, 0.0, 0.0))
+    bpy.context.view_layer.update()
+    world0, basis0 = obj.matrix_world.copy(), obj.matrix_basis.copy()
+    root = api.rig_object(obj, checkpoint)
+    bpy.context.view_layer.update()
+    assert root.parent == node and obj.parent is None
+    assert np.allclose(obj.matrix_world, world0, atol=1e-5) and np.allclose(root.matrix_world, world0, atol=1e-5)
+    blobs = api.blobs_of(root)
+    blob0 = blobs[0].matrix_world.copy()
+    rest = api.read_pose(root, blobs)
+    move = Matrix.LocRotScale(Vector((1.0, 2.0, 0.0)), Euler((0.0, 0.0, 0.7)).to_quaternion(), Vector((1.0, 1.0, 1.0)))
+    node.matrix_world = move @ node.matrix_world
+    bpy.context.view_layer.update()
+    assert np.allclose(obj.matrix_world, move @ world0, atol=1e-5)
+    assert np.allclose(blobs[0].matrix_world, move @ blob0, atol=1e-5)
+    assert np.allclose(api.read_pose(root, blobs).location, rest.location, atol=1e-5)  # the pose is the rig's own
+    api.remove_rig(root)
+    bpy.context.view_layer.update()
+    assert obj.parent == node and len(obj.constraints) == 0
+    assert obj.matrix_parent_inverse == Matrix.Translation((0.1, 0.0, 0.0)) and obj.matrix_basis == basis0
+    assert np.allclose(obj.matrix_world, move @ world0, atol=1e-5)
+
+    node.scale = (1.0, 3.0, 1.0)
+    obj.rotation_euler = (0.0, 0.0, 0.5)  # a turn under a non-uniform scale: a sheared world matrix
+    before = sorted(o.name for o in bpy.data.objects)
+    with pytest.raises(api.RigError, match="sheared by its parent 'node'"):
+        api.rig_object(obj, checkpoint)
+    assert sorted(o.name for o in bpy.data.objects) == before and obj.parent == node
 
 
 def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint, capfd):
