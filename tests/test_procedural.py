@@ -86,35 +86,6 @@ def test_pair_sampler_batches_and_rejects_oversized_requests():
         PairSampler([seq], n_points=1000, n_queries=200)
 
 
-def test_motion_weighted_queries_go_where_the_pose_moved_the_surface():
-    from scipy.spatial import cKDTree
-
-    from training.data import MOTION_FLOOR, PairSampler
-    spec = SampleSpec(n_surface=2000, n_uniform=600, n_near=2000, mesh_res=64)
-    seq = procedural_sequence("quadruped", 0, 0, spec, max_frames=4)  # a walk: the legs swing
-    pairs = ((0, 2), (1, 3), (3, 0))
-
-    def moved(m: int, m2: int, picked: np.ndarray) -> float:
-        """The share of near queries of frame m2 off frame m's surface: where the pose moved it."""
-        near = seq.near[m2][picked]
-        farther = cKDTree(seq.surface[m]).query(near)[0] - cKDTree(seq.surface[m2]).query(near)[0]
-        return float((farther > MOTION_FLOOR).mean())
-
-    sampler = PairSampler([seq], n_points=128, n_queries=400, seed=2, motion_share=0.8)
-    weighted = [moved(m, m2, sampler.rng.choice(2000, 400, replace=False, p=sampler._near_odds(seq, m, m2)))
-                for m, m2 in pairs]
-    everywhere = [moved(m, m2, np.arange(2000)) for m, m2 in pairs]
-    # A fifth of the surface moved (the legs' swing, and the surface samples' own spacing); the
-    # weighted queries hold two and a half times that share (measured 0.15-0.25 against 0.45-0.64).
-    assert max(everywhere) < 0.3 and all(w > 2.0 * e for w, e in zip(weighted, everywhere, strict=True))
-    assert PairSampler([seq], n_points=128, n_queries=400)._near_odds(seq, 0, 2) is None  # off: as before
-    assert sampler.batch(3, alpha_ns=1.0)["queries"].shape == (3, 400, 3)
-    odds = sampler._near_odds(seq, 1, 1)
-    assert np.allclose(odds, 1.0 / len(odds))  # a pair of one frame: nothing moved, uniform odds
-    with pytest.raises(ValueError, match="motion_share"):
-        PairSampler([seq], n_points=128, n_queries=400, motion_share=1.0)
-
-
 def test_pair_sampler_gives_mixed_in_sequences_their_share_of_the_pairs():
     from training.data import PairSampler
     spec = SampleSpec(n_surface=300, n_uniform=300, n_near=300, mesh_res=64)

@@ -22,7 +22,6 @@ import numpy as np
 import torch
 import trimesh
 from scipy.ndimage import map_coordinates
-from scipy.spatial import cKDTree
 
 from canor_core.geometry import grid_cell_samples, grid_points
 from canor_core.inference import Normalization, surface_samples
@@ -227,12 +226,6 @@ def load_procedural(category: str, n_identities: int, sequences_per_identity: in
     return CategoryData(category, splits)
 
 
-# For PairSampler's motion-weighted queries, a near-surface sample of the target frame lies where
-# the pose moved the surface when the source frame's surface is farther from it than the target's
-# own by more than this (normalized units: the spacing of the surface samples, and their noise).
-MOTION_FLOOR = 0.01
-
-
 class PairSampler:
     """Training batches: identity frame M, pose frame M' of one sequence, and queries of M'.
 
@@ -242,7 +235,7 @@ class PairSampler:
 
     def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0,
                  mixed: int = 0, mix_share: float = 0.25, stretch: float = 0.0, turn: float = 0.0,
-                 turn_share: float = 0.5, motion_share: float = 0.0,
+                 turn_share: float = 0.5,
                  grid: tuple[int, float] = (SampleSpec.grid_res, SampleSpec.half_extent)):
         """Pairs are drawn from the sequences in proportion to their frames; with ``mixed`` > 0
         the last ``mixed`` sequences (another category's, mixed in) make up a share
@@ -255,22 +248,14 @@ class PairSampler:
         uniform in [0, turn] about a uniform random axis (a new pose in which every blob must
         turn: a body lying on its side is rare in the clips); the batch then also holds each
         pair's ``turn`` (B, 3, 3) and ``turn_centre`` (B, 3) (the identity and zero for a pair
-        left upright), for ``training.losses.turn_consistency_loss``. ``motion_share`` > 0: that
-        share of the near-surface queries is drawn in proportion to the square of how much farther
-        each near sample is from the source frame's surface than from the target's own (beyond
-        ``MOTION_FLOOR``), the rest uniformly: the queries go where the pose moved the surface
-        (a bent elbow, a raised leg) rather than in proportion to area, where a big head or torso
-        takes most of them.
-        ``grid``: the voxel grid's resolution and half-extent, whose occupancy fractions are
-        resampled under either map."""
+        left upright), for ``training.losses.turn_consistency_loss``. ``grid``: the voxel grid's
+        resolution and half-extent, whose occupancy fractions are resampled under either map."""
         if not 0.0 <= stretch < 1.0:
             raise ValueError(f"stretch must be in [0, 1); got {stretch!r}")
         if not 0.0 <= turn <= 180.0:
             raise ValueError(f"turn must be an angle in [0, 180] degrees; got {turn!r}")
         if not 0.0 <= turn_share <= 1.0:
             raise ValueError(f"turn_share must be in [0, 1]; got {turn_share!r}")
-        if not 0.0 <= motion_share < 1.0:  # some uniform odds: as many queries as asked for
-            raise ValueError(f"motion_share must be in [0, 1); got {motion_share!r}")
         if not sequences:
             raise ValueError("no sequences to sample from")
         pools = min(min(s.surface.shape[1], s.uniform.shape[1], s.near.shape[1]) for s in sequences)
@@ -292,25 +277,6 @@ class PairSampler:
         self.weights = weights / weights.sum()
         self.rng = np.random.default_rng(seed)
         self.stretch, self.turn, self.turn_share, self.grid = stretch, turn, turn_share, grid
-        self.motion_share = motion_share
-
-    def _near_odds(self, seq: SequenceSamples, m: int, m2: int) -> np.ndarray | None:
-        """How likely each of frame m2's near-surface samples is to be a query (None: uniform):
-        with ``motion_share``, a mixture of the uniform odds and odds in proportion to the square
-        of how far the pose moved the surface there (see ``__init__``)."""
-        if not self.motion_share:
-            return None
-        near = seq.near[m2]
-        # how much farther the source's surface is than the target's own (which the near samples
-        # were drawn about): 0 where the pose left the surface where it was
-        farther = (cKDTree(seq.surface[m, :, :3]).query(near, workers=1)[0]
-                   - cKDTree(seq.surface[m2, :, :3]).query(near, workers=1)[0])
-        moved = np.maximum(farther - MOTION_FLOOR, 0.0) ** 2
-        uniform = np.full(len(near), 1.0 / len(near))
-        if not moved.sum() > 0:
-            return uniform
-        odds = (1.0 - self.motion_share) * uniform + self.motion_share * moved / moved.sum()
-        return odds / odds.sum()
 
     def state(self) -> dict:
         return self.rng.bit_generator.state
@@ -328,7 +294,7 @@ class PairSampler:
             out["source"].append(seq.surface[m, rng.choice(seq.surface.shape[1], self.n_points, replace=False)])
             out["target"].append(seq.surface[m2, rng.choice(seq.surface.shape[1], self.n_points, replace=False)])
             iu = rng.choice(seq.uniform.shape[1], self.n_queries - n_near, replace=False)
-            inn = rng.choice(seq.near.shape[1], n_near, replace=False, p=self._near_odds(seq, m, m2))
+            inn = rng.choice(seq.near.shape[1], n_near, replace=False)
             out["queries"].append(np.concatenate([seq.uniform[m2, iu], seq.near[m2, inn]]))
             out["occupancy"].append(np.concatenate([seq.uniform_occ[m2, iu], seq.near_occ[m2, inn]]))
             out["grid_occupancy"].append(seq.grid_occ[m2])

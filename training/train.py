@@ -83,10 +83,6 @@ class TrainConfig:
     # blob must turn with it (a body on its side is rare in the clips); see training.data.PairSampler.
     turn: float = 0.0
     turn_share: float = 0.5
-    # Motion-weighted queries (a deviation; 0 = off): this share of the near-surface queries is
-    # drawn where the pose moved the surface (far from the source frame's surface), not in
-    # proportion to area; see training.data.PairSampler.
-    motion_queries: float = 0.0
     # λ of L_turn (a deviation; 0 = off; needs turn > 0): the blobs read from a turned target must
     # be those read from the upright one, turned; see training.losses.turn_consistency_loss.
     lambda_turn: float = 0.0
@@ -373,7 +369,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
                                                 anneal_strategy="linear")
     sampler = PairSampler(data.splits["train"], model_cfg.n_points, cfg.n_queries, seed=cfg.seed + 1000 * env.rank,
                           mixed=data.mixed, mix_share=cfg.mix_share, stretch=cfg.stretch, turn=cfg.turn,
-                          turn_share=cfg.turn_share, motion_share=cfg.motion_queries,
+                          turn_share=cfg.turn_share,
                           grid=(model_cfg.grid_res, model_cfg.half_extent))
     history: list[dict] = []
     step = 0
