@@ -214,8 +214,8 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
                collection: bpy.types.Collection | None = None) -> bpy.types.Object:
     """Rig a mesh object: encode it and build the root and blob empties. The mesh's data is
     not touched; the object gets a Child Of constraint so it follows the root, and the root
-    takes its place under its parent if it has one (``_take_parent``; ``remove_rig`` gives it
-    back). ``model``
+    takes its place under its parent if it has one (``_take_parent``, which says where it cannot;
+    ``remove_rig`` gives it back). ``model``
     ``"AUTO"``: the bundled model whose decoded rest pose reproduces the mesh best
     (``models.rank_models``; every score is kept on the root, ``root["canor_model_scores"]``).
     The rig's fit to the mesh is kept as ``root["canor_fit"]`` (``models.fit_score``; below
@@ -234,7 +234,6 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
         raise RigError(f"'{obj.name}' is deformed by its {' and '.join(armatures)}: CANOR rigs the mesh's "
                        f"rest shape, and the armature would deform the bake again; {fix} first")
     bpy.context.view_layer.update()  # the world matrices of objects a script just moved
-    _check_unsheared(obj)
     scores = None
     try:
         if model == models.AUTO:
@@ -289,7 +288,10 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     follow = obj.constraints.new("CHILD_OF")
     follow.name = FOLLOW_CONSTRAINT
     follow.target = root
-    follow.inverse_matrix = world.inverted_safe()
+    # the root's own world matrix: the mesh's under the same parent, else without what an
+    # object's location, rotation and scale cannot hold (shear)
+    placed = world if root.parent is not None else Matrix.LocRotScale(*world.decompose())
+    follow.inverse_matrix = placed.inverted_safe()
     return root
 
 
@@ -300,49 +302,66 @@ def _take_parent(obj: bpy.types.Object, root: bpy.types.Object, world: Matrix) -
     """The root takes the mesh's place under its parent, if it has one, and the mesh follows the
     parent through the root: the rig moves with whatever moved the mesh, and the mesh, which the
     rig's Child Of constraint carries with the root, is not carried by its parent a second time.
-    The link is kept (``parent_json``) and given back by ``remove_rig``. ``world``: the mesh's
-    world matrix (the depsgraph's, current)."""
+    The link is kept (``parent_json``, ``parent``) and given back by ``remove_rig``. ``world``:
+    the mesh's world matrix (the depsgraph's, current).
+
+    Where the mesh's own transform could not stand for its world matrix once unparented, the mesh
+    keeps its parent and the root stays unparented, as it is placed (the rig then does not follow
+    the parent; said on the console): a parent of another kind than an object or a bone (a
+    lattice, a path, vertices), a transform that is keyframed or driven (its keys are relative to
+    the parent), and a world matrix with shear (a non-uniform scale above a turn)."""
     parent = obj.parent
     if parent is None:
         return
+    why = _kept_parent(obj)
+    if why:
+        print(f"[canor] '{obj.name}' keeps its parent '{parent.name}' ({why}): move it by the rig's root, "
+              "or the empties stay behind")
+        return
     link = {name: getattr(obj, name) for name in _PARENT_LINK}
-    link["parent_vertices"] = list(obj.parent_vertices)
     link["inverse"] = [list(row) for row in obj.matrix_parent_inverse]
     link["basis"] = [list(row) for row in obj.matrix_basis]
     obj.parent = None
+    obj.matrix_parent_inverse = Matrix.Identity(4)
     obj.matrix_world = world
     root.parent = parent
     for name in _PARENT_LINK:
         setattr(root, name, link[name])
-    root.parent_vertices = link["parent_vertices"]
     root.matrix_parent_inverse, root.matrix_basis = Matrix(link["inverse"]), Matrix(link["basis"])
     root.canor.parent_json = json.dumps(link)
+    root.canor.parent = parent
 
 
-def _give_parent_back(root: bpy.types.Object, obj: bpy.types.Object) -> None:
-    """Undo ``_take_parent``: the mesh back under the root's parent, with its own link as it was."""
-    if not root.canor.parent_json:
-        return
-    link = json.loads(root.canor.parent_json)
-    if root.parent is None:  # the user took the rig off the parent: the mesh stays where it is
-        return
-    obj.parent = root.parent
-    for name in _PARENT_LINK:
-        setattr(obj, name, link[name])
-    obj.parent_vertices = link["parent_vertices"]
-    obj.matrix_parent_inverse, obj.matrix_basis = Matrix(link["inverse"]), Matrix(link["basis"])
+def _kept_parent(obj: bpy.types.Object) -> str:
+    """Why a parented mesh keeps its parent under the rig (``_take_parent``), or ""."""
+    if obj.parent_type not in {"OBJECT", "BONE"}:
+        return f"a {obj.parent_type.lower()} parent"
+    anim = obj.animation_data
+    if anim is not None:
+        from bpy_extras.anim_utils import action_get_channelbag_for_slot
 
-
-def _check_unsheared(obj: bpy.types.Object) -> None:
-    """A parented mesh gives its parent to the rig (``_take_parent``) and keeps its world
-    transform as its own, which a location, rotation and scale can hold only without shear."""
-    if obj.parent is None:
-        return
+        bag = action_get_channelbag_for_slot(anim.action, anim.action_slot) if anim.action is not None else None
+        paths = [c.data_path for c in (bag.fcurves if bag is not None else [])] + [d.data_path for d in anim.drivers]
+        if any(p.startswith(("location", "rotation_", "scale", "delta_")) for p in paths):
+            return "its transform is animated"
     world = np.asarray(obj.matrix_world)
     kept = np.asarray(Matrix.LocRotScale(*obj.matrix_world.decompose()))
     if not np.allclose(kept, world, rtol=0.0, atol=1e-5 * max(1.0, float(np.abs(world).max()))):
-        raise RigError(f"'{obj.name}' is sheared by its parent '{obj.parent.name}' (a non-uniform scale above "
-                       "a rotation), which the rig cannot carry; apply the parents' scale first (Ctrl A)")
+        return "it is sheared by a non-uniform scale above a turn"
+    return ""
+
+
+def _give_parent_back(root: bpy.types.Object, obj: bpy.types.Object) -> None:
+    """Undo ``_take_parent``: the mesh back under its parent, with its own link as it was. If the
+    user has since taken the root off that parent, the mesh stays where it stands, unparented."""
+    parent = root.canor.parent
+    if not root.canor.parent_json or parent is None or root.parent != parent:
+        return
+    link = json.loads(root.canor.parent_json)
+    obj.parent = parent
+    for name in _PARENT_LINK:
+        setattr(obj, name, link[name])
+    obj.matrix_parent_inverse, obj.matrix_basis = Matrix(link["inverse"]), Matrix(link["basis"])
 
 
 def _remove_cache_modifier(obj: bpy.types.Object) -> None:
@@ -618,15 +637,24 @@ def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None
          progress: Callable[[BakeStep], None] | None = None) -> Path:
     """Bake synchronously (headless and scripts); prints progress, each phase with its ETA
     (or calls ``progress`` with each ``BakeStep``). -> the cache file."""
+    from canor_core.inference import MESH_FIT
+
     frame_start = scene.frame_start if frame_start is None else frame_start
     frame_end = scene.frame_end if frame_end is None else frame_end
-    printers: dict[str, cache.Progress] = {}
+    n = frame_end - frame_start + 1
+
+    def printer(phase: str) -> cache.Progress:  # its clock starts when its phase does
+        return cache.Progress(f"baking '{root.name}' ({mode.lower()})" + ("" if phase == FRAMES else f", {phase}"), n)
+
+    first = FITTING if mode == "REMESH" and MESH_FIT else FRAMES
+    printers = {first: printer(first)}
     for step in bake_steps(scene, root, frame_start, frame_end, mode, resolution):
         if progress is not None:
             progress(step)
             continue
-        what = f"baking '{root.name}' ({mode.lower()})" + ("" if step.phase == FRAMES else f", {step.phase}")
-        printers.setdefault(step.phase, cache.Progress(what, step.total))(step.done)
+        printers.setdefault(step.phase, printer(step.phase))(step.done)
+        if step.phase == FITTING and step.done == step.total:
+            printers[FRAMES] = printer(FRAMES)
     return cache_file(root, mode)
 
 

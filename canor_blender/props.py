@@ -27,7 +27,8 @@ class CanorObject(bpy.types.PropertyGroup):
     model: StringProperty(description="bundled model name or checkpoint path")
     rig_json: StringProperty(description="the encoded rig (canor_core.Rig.to_dict)")
     cache_dir: StringProperty(subtype="DIR_PATH", description="folder for cache files (default: next to the .blend)")
-    # The mesh's parent link, which the root takes while the mesh is rigged (JSON; empty if none).
+    # The mesh's parent and its link, which the root takes while the mesh is rigged (JSON; empty if none).
+    parent: PointerProperty(type=bpy.types.Object, description="the rigged mesh's parent")
     parent_json: StringProperty()
     # Blob only.
     blob_index: IntProperty(default=-1)

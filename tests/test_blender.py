@@ -257,7 +257,9 @@ def test_a_parented_mesh_and_its_rig_move_with_the_parent_once(scene, checkpoint
     """A mesh under a parent (the node empties of a glTF or FBX import): the root takes its place
     under the parent, so moving the parent moves the rig and the mesh together, the mesh once,
     not once by its parent and again by the rig's constraint; removing the rig puts the mesh back
-    under its parent as it was. A parent that shears the mesh is refused, nothing changed."""
+    under its parent as it was, unless the user took the root off it. Where the mesh's own transform
+    could not stand for its world matrix unparented (keyed, or sheared by its parent), the mesh keeps
+    its parent, and the rig stays as it was before (unparented, placed like the mesh)."""
     sc, obj = scene
     node = bpy.data.objects.new("node", None)
     sc.collection.objects.link(node)
@@ -285,12 +287,26 @@ def test_a_parented_mesh_and_its_rig_move_with_the_parent_once(scene, checkpoint
     assert obj.matrix_parent_inverse == Matrix.Translation((0.1, 0.0, 0.0)) and obj.matrix_basis == basis0
     assert np.allclose(obj.matrix_world, move @ world0, atol=1e-5)
 
-    node.scale = (1.0, 3.0, 1.0)
-    obj.rotation_euler = (0.0, 0.0, 0.5)  # a turn under a non-uniform scale: a sheared world matrix
-    before = sorted(o.name for o in bpy.data.objects)
-    with pytest.raises(api.RigError, match="sheared by its parent 'node'"):
-        api.rig_object(obj, checkpoint)
-    assert sorted(o.name for o in bpy.data.objects) == before and obj.parent == node
+    rigged_at = obj.matrix_world.copy()
+    root = api.rig_object(obj, checkpoint)
+    root.parent = None  # the user takes the rig off the parent: the mesh stays off it, where it was rigged
+    api.remove_rig(root)
+    bpy.context.view_layer.update()
+    assert obj.parent is None and np.allclose(obj.matrix_world, rigged_at, atol=1e-5)
+
+    obj.parent, obj.matrix_parent_inverse, obj.matrix_basis = node, Matrix.Identity(4), basis0
+    obj.keyframe_insert("location", frame=1)  # keys relative to the parent
+    for keyed in (True, False):
+        if not keyed:
+            obj.animation_data_clear()
+            node.scale = (1.0, 3.0, 1.0)
+            obj.rotation_euler = (0.0, 0.0, 0.5)  # a turn under a non-uniform scale: a sheared world matrix
+        bpy.context.view_layer.update()
+        world = obj.matrix_world.copy()
+        root = api.rig_object(obj, checkpoint)
+        bpy.context.view_layer.update()
+        assert obj.parent == node and root.parent is None and np.allclose(obj.matrix_world, world, atol=1e-5)
+        api.remove_rig(root)
 
 
 def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint, capfd):
