@@ -646,15 +646,14 @@ def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None
     def printer(phase: str) -> cache.Progress:  # its clock starts when its phase does
         return cache.Progress(f"baking '{root.name}' ({mode.lower()})" + ("" if phase == FRAMES else f", {phase}"), n)
 
-    first = FITTING if mode == "REMESH" and MESH_FIT else FRAMES
-    printers = {first: printer(first)}
+    shown = printer(FITTING if mode == "REMESH" and MESH_FIT else FRAMES)
     for step in bake_steps(scene, root, frame_start, frame_end, mode, resolution):
         if progress is not None:
             progress(step)
             continue
-        printers.setdefault(step.phase, printer(step.phase))(step.done)
+        shown(step.done)
         if step.phase == FITTING and step.done == step.total:
-            printers[FRAMES] = printer(FRAMES)
+            shown = printer(FRAMES)
     return cache_file(root, mode)
 
 
