@@ -124,6 +124,9 @@ def test_warm_start_refuses_another_model_config(tmp_path, cache, capsys):
     ckpt = tmp_path / "a" / "run" / "checkpoint.safetensors"
     with pytest.raises(ValueError, match="model config"):
         train(small(tmp_path / "b", cache, init_from=str(ckpt), model={"dim": 48}), log=lambda *a: None)
+    # More surface samples for the encoder change no weight: that warm start is taken.
+    more = train(small(tmp_path / "d", cache, init_from=str(ckpt), model={"n_points": 384}), log=lambda *a: None)
+    assert more["step"] == 12
     assert main(["--preset", "test", f"out_dir={tmp_path / 'c'}", f"cache_dir={cache}",
                  f"init_from={tmp_path / 'missing.safetensors'}"]) == 2
     assert "missing.safetensors" in capsys.readouterr().err

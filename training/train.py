@@ -218,6 +218,10 @@ def weights_digest(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
+# Model config fields a warm start may change: none of the weights depends on them.
+WARM_START_FREE = ("n_points",)
+
+
 @torch.no_grad()
 def warm_start_record(init_from: str, model_cfg: CanorConfig) -> dict[str, Any]:
     """Load a warm-start checkpoint and describe it for the new run's metadata: what it was
@@ -227,7 +231,8 @@ def warm_start_record(init_from: str, model_cfg: CanorConfig) -> dict[str, Any]:
 
     path = resolve_model(init_from)
     saved, meta = load_checkpoint(path)
-    if saved.cfg != model_cfg:
+    # How many surface samples the encoder reads changes no weight (a warm start may read more).
+    if saved.cfg.replace(**{k: getattr(model_cfg, k) for k in WARM_START_FREE}) != model_cfg:
         raise ConfigError(f"init_from={init_from}: its model config {saved.cfg.to_dict()} differs from this run's "
                          f"{model_cfg.to_dict()}; set the same preset and model overrides")
     history = meta.get("history", [])
