@@ -34,6 +34,17 @@ def _active_rig(context) -> bpy.types.Object:
     return root
 
 
+def _left_out(others: list[str]) -> str:
+    """What Rig says about the other selected meshes: it rigs the active one alone (a character
+    imported in pieces, a body and its horns or hair, moves as one only when joined first)."""
+    if not others:
+        return ""
+    names = ", ".join(f"'{n}'" for n in others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+    return (f"the other selected mesh{'es' if len(others) > 1 else ''} ({names}) {'are' if len(others) > 1 else 'is'} "
+            "not rigged: CANOR rigs the active mesh; to move pieces with it, join them into it first "
+            "(Object > Join) and rig again")
+
+
 class CANOR_OT_rig(bpy.types.Operator):
     """Encode the selected mesh into blobs and build a rig of empties"""
 
@@ -52,12 +63,14 @@ class CANOR_OT_rig(bpy.types.Operator):
                 raise api.RigError("choose a checkpoint file (Model: Checkpoint file...), or pick a bundled model"
                                    if settings.model == "FILE" and not self.model else
                                    "choose a model: no bundled model is installed, pick a checkpoint file")
+            others = [o.name for o in context.selected_objects if o.type == "MESH" and o != context.active_object]
             root = api.rig_object(context.active_object, model, seed=self.seed)
         except Exception as exc:  # noqa: BLE001 - reported to the user, nothing was created
             return _fail(self, exc)
         picked = f" (Auto picked '{root.canor.model}': best rest fit)" if "canor_model_scores" in root else ""
         done = f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs{picked}"
-        warning = models.poor_fit_warning(root.get("canor_fit", 1.0))
+        warning = "; ".join(w for w in (models.poor_fit_warning(root.get("canor_fit", 1.0)),
+                                        _left_out(others)) if w)
         if warning:
             self.report({"WARNING"}, f"{done}, but {warning}")
         else:

@@ -98,6 +98,29 @@ def test_rig_makes_one_empty_per_blob_with_its_transform(scene, checkpoint):
     assert np.allclose(api.read_pose(root).location, rest.location, atol=1e-5)
 
 
+def test_rig_with_other_meshes_selected_rigs_the_active_one_and_names_the_others(scene, checkpoint, capfd):
+    """A character imported in pieces (a body and its horns): Rig rigs the active mesh, says
+    which selected meshes it left out and how to rig them with it (join), and leaves them alone."""
+    sc, obj = scene
+    horns = api.new_mesh_object(sc.collection, "horns", vertices(obj) + 0.5, np.asarray(
+        [tuple(p.vertices) for p in obj.data.polygons]))
+    for o in (obj, horns):
+        o.select_set(True)
+    before = vertices(horns).copy()
+    capfd.readouterr()
+    assert bpy.ops.canor.rig(model=checkpoint) == {"FINISHED"}
+    out = capfd.readouterr().out
+    assert api.rig_of(obj) is not None and api.rig_of(horns) is None
+    assert "rigged 'toy'" in out and "('horns') is not rigged" in out and "Object > Join" in out, out
+    assert np.array_equal(vertices(horns), before) and not horns.modifiers and horns.parent is None
+    # Alone, the same mesh rigs without the warning.
+    api.remove_rig(api.rig_of(obj))
+    horns.select_set(False)
+    capfd.readouterr()
+    assert bpy.ops.canor.rig(model=checkpoint) == {"FINISHED"}
+    assert "not rigged" not in capfd.readouterr().out
+
+
 def test_reset_pose_and_scale_edit(scene, checkpoint):
     sc, obj = scene
     root = api.rig_object(obj, checkpoint)
