@@ -45,10 +45,13 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", help="bundled model name or checkpoint (default: a fitted tiny model)")
     parser.add_argument("--fit-steps", type=int, default=150)
-    parser.add_argument("--frames", type=int, default=12)
+    parser.add_argument("--frames", type=int, default=12, help="frames a bake (at least 2: a frame's time is "
+                        "the median between two steps, the rest is setup)")
     parser.add_argument("--grid", type=int, default=112, help="toy meshing resolution (112: about 10k vertices)")
     parser.add_argument("--resolution", type=int, default=128, help="neural remesh resolution")
     args = parser.parse_args(argv)
+    if args.frames < 2:
+        parser.error(f"--frames must be at least 2 (got {args.frames}): one frame cannot be told apart from setup")
     torch.manual_seed(0)
     tmp = Path(tempfile.mkdtemp(prefix="canor_bench_"))
     checkpoint = args.checkpoint
