@@ -191,6 +191,42 @@ def test_reach_term_is_off_by_default_and_draws_a_blob_to_an_unheld_part():
         canor_loss(outputs, occupancy, grid_occupancy, 0.1, lambda_reach=2.0)
 
 
+def test_skin_term_asks_for_a_blob_on_a_part_that_moves_on_its_own():
+    """L_skin: the source's samples carried by blob skinning against the target's. An arm turns
+    90° about its joint while the body stays: with a blob on the arm that turns with it, the
+    carried samples land on the target (up to the blend's leak at the joint); with both blobs on
+    the body, the arm stays where it was and the term is large. Off by default in canor_loss."""
+    from training.losses import canor_loss, skinning_loss
+
+    body = torch.stack([torch.linspace(0.0, 0.3, 8), torch.zeros(8), torch.zeros(8)], -1)
+    arm = torch.stack([torch.linspace(0.6, 1.0, 8), torch.zeros(8), torch.zeros(8)], -1)
+    turned = torch.stack([torch.full((8,), 0.5), torch.linspace(0.1, 0.5, 8), torch.zeros(8)], -1)  # about (0.5, 0, 0)
+    source, target = torch.cat([body, arm])[None], torch.cat([body, turned])[None]  # (1, 16, 3)
+
+    def blobs(x, r):
+        return Blobs(x=torch.tensor([x]), r=torch.tensor([r]), s=torch.full((1, 2, 1), 0.15),
+                     o=torch.ones(1, 2), f=torch.zeros(1, 2, 4))
+
+    still, quarter = [1.0, 0.0, 0.0, 0.0], [0.5 ** 0.5, 0.0, 0.0, 0.5 ** 0.5]  # identity, 90° about z
+    held_rest, held_posed = blobs([[0.15, 0, 0], [0.8, 0, 0]], [still] * 2), blobs([[0.15, 0, 0], [0.5, 0.3, 0]],
+                                                                                  [still, quarter])
+    unheld = blobs([[0.1, 0, 0], [0.2, 0, 0]], [still] * 2)
+    assert torch.isclose(skinning_loss(source, held_rest, held_rest, source), torch.tensor(0.0), atol=1e-6)
+    held = skinning_loss(source, held_rest, held_posed, target)
+    missed = skinning_loss(source, unheld, unheld, target)
+    assert held < 0.01 and missed > 0.1, (held, missed)
+
+    outputs = {"logits": torch.zeros(1, 4), "grid_weights": torch.ones(1, 8), "blobs": held_posed,
+               "source": {"blobs": held_rest}}
+    occupancy, grid_occupancy = torch.ones(1, 4), torch.ones(1, 8)
+    paper = canor_loss(outputs, occupancy, grid_occupancy, 0.1, surface=target)
+    assert "skin" not in paper
+    with_skin = canor_loss(outputs, occupancy, grid_occupancy, 0.1, surface=target, lambda_skin=2.0, source=source)
+    assert torch.isclose(with_skin["loss"], paper["loss"] + 2.0 * held)
+    with pytest.raises(ValueError, match="source"):
+        canor_loss(outputs, occupancy, grid_occupancy, 0.1, surface=target, lambda_skin=2.0)
+
+
 def test_turn_term_is_zero_for_blobs_that_turn_with_the_body_and_grows_with_the_error():
     """L_turn holds the blobs read from a turned frame to the upright frame's blobs turned:
     zero when centres and rotations turned with it (q and -q alike), about 1 for rotations

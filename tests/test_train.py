@@ -146,6 +146,17 @@ def test_turn_term_trains_with_turned_pairs_and_needs_them(tmp_path, cache):
         train(small(tmp_path / "b", cache, lambda_turn=1.0), log=lambda *a: None)
 
 
+def test_skin_term_trains_and_is_logged(tmp_path, cache):
+    """lambda_skin adds L_skin (logged as `skin`), and the term falls as the blobs learn the
+    pairs' motions."""
+    lines = []
+    result = train(small(tmp_path, cache, lambda_skin=1.0, steps=24, log_every=3), log=lines.append)
+    assert result["step"] == 24
+    skin = [float(ln.split(", skin ")[1].split(")")[0]) for ln in lines if ln.startswith("[train] step")]
+    assert len(skin) == 8 and all(np.isfinite(skin)) and min(skin) > 0
+    assert np.mean(skin[-3:]) < np.mean(skin[:3]), skin
+
+
 @pytest.mark.skipif(not FOX.exists(), reason="shared data not present")
 def test_mixed_procedural_identities_join_only_the_real_training_pairs(tmp_path, cache):
     """mix_category: the train identities of a procedural category join a real folder's

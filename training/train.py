@@ -74,6 +74,10 @@ class TrainConfig:
     # λ of L_reach, the mean distance from the target's surface samples to the nearest blob
     # centre (a deviation; 0 = off): see training.losses.surface_reach_loss.
     lambda_reach: float = 0.0
+    # λ of L_skin, the Chamfer distance between the source's surface samples carried to the
+    # target's pose by blob skinning and the target's (a deviation; 0 = off): see
+    # training.losses.skinning_loss.
+    lambda_skin: float = 0.0
     # Stretch augmentation (a deviation; 0 = off): each training pair is stretched along x, y, z
     # by factors in [1 - stretch, 1 + stretch], a new identity for real data with few of them; see
     # training.data.PairSampler.
@@ -424,7 +428,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             outputs = net(batch["source"], batch["target"], batch["queries"])
         outputs = {k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in outputs.items()}
         terms = canor_loss(outputs, batch["occupancy"], batch["grid_occupancy"], cfg.lambda_vox,
-                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3])
+                           cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3],
+                           cfg.lambda_skin, batch["source"][..., :3], model_cfg.kernel_c)
         if cfg.lambda_turn:
             terms["turn"] = turn_term(model, outputs["target"]["blobs"], batch, cfg)
             terms["loss"] = terms["loss"] + cfg.lambda_turn * terms["turn"]
@@ -445,7 +450,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
             eta = (cfg.steps - step) / max(rate, 1e-9)
             say(f"[train] step {step}/{cfg.steps} loss {mean['loss']:.4f} (recon {mean['recon']:.4f}, "
                 f"vox {mean['vox']:.4f}"
-                + "".join(f", {k} {mean[k]:.4f}" for k in ("cover", "reach", "turn") if k in mean)
+                + "".join(f", {k} {mean[k]:.4f}" for k in ("cover", "reach", "skin", "turn") if k in mean)
                 + f") α_ns {alpha_ns(step - 1, cfg):.2f} lr {lr:.2e} "
                 f"{rate:.2f} it/s ETA {eta / 60:.1f} min")
             history.append({"step": step, "wall_s": round(dt, 3), **{k: round(v, 6) for k, v in mean.items()}})
