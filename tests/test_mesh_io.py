@@ -88,6 +88,39 @@ def test_splits_hold_out_identities_and_longest_clips():
         split_mesh_sequences(only_b, ["B"], 1, False)
 
 
+def test_surface_tracks_follow_the_same_points_through_the_frames():
+    """A mesh that turns and moves as a whole carries its tracks with it: every frame's tracks
+    are the first frame's, turned and moved, and they lie on that frame's surface. A pair's
+    source and target tracks are the same points in two frames (training.data.PairSampler)."""
+    from canor_core.inference import Normalization
+    from training.data import PairSampler, mesh_sequence_samples, surface_tracks
+
+    base = trimesh.creation.box((0.4, 0.2, 0.1))
+    turn = trimesh.transformations.rotation_matrix(0.7, [0, 0, 1])[:3, :3]
+    verts = np.stack([base.vertices, base.vertices @ turn.T + [0.1, 0.0, 0.05]]).astype(np.float32)
+    seq = MeshSequence("box/turn", "box", verts, np.asarray(base.faces))
+    norm = Normalization.of_points(verts[0].astype(np.float64))
+    tracks = surface_tracks(seq, norm, 300)  # (2, 300, 3)
+    assert tracks.shape == (2, 300, 3)
+    p0, p1 = norm.to_object(tracks[0]), norm.to_object(tracks[1])
+    assert np.allclose(p1, p0 @ turn.T + [0.1, 0.0, 0.05], atol=1e-5)
+    in_box = (p1 - [0.1, 0.0, 0.05]) @ turn  # back in the box's own frame: on one of its faces
+    assert np.allclose(np.abs(in_box / [0.2, 0.1, 0.05]).max(1), 1.0, atol=1e-5)
+    assert np.array_equal(surface_tracks(seq, norm, 300), tracks)  # seeded
+
+    samples = mesh_sequence_samples(seq, SampleSpec(n_surface=512, n_uniform=512, n_near=512))
+    samples.tracks = tracks
+    batch = PairSampler([samples], n_points=128, n_queries=128, tracks=64).batch(6, alpha_ns=0.5)
+    src = norm.to_object(batch["track_source"].double().numpy().reshape(-1, 3)).reshape(6, 64, 3)
+    tgt = norm.to_object(batch["track_target"].double().numpy().reshape(-1, 3)).reshape(6, 64, 3)
+    for a, b in zip(src, tgt, strict=True):  # the same points, in the same frame or carried to the other
+        assert min(np.abs(b - a).max(), np.abs(b - (a @ turn.T + [0.1, 0.0, 0.05])).max(),
+                   np.abs(a - (b @ turn.T + [0.1, 0.0, 0.05])).max()) < 1e-5
+    samples.tracks = None
+    with pytest.raises(ValueError, match="surface tracks"):
+        PairSampler([samples], n_points=128, n_queries=128, tracks=64)
+
+
 @pytest.mark.skipif(not (DATA / "animals" / "Fox.glb").exists(), reason="shared data not present")
 def test_animated_glb_clips_through_blender(tmp_path):
     cat = tmp_path / "animals"

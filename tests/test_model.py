@@ -215,6 +215,10 @@ def test_skin_term_asks_for_a_blob_on_a_part_that_moves_on_its_own():
     held = skinning_loss(source, held_rest, held_posed, target)
     missed = skinning_loss(source, unheld, unheld, target)
     assert held < 0.01 and missed > 0.1, (held, missed)
+    # The same points in both frames (surface tracks): the mean distance from their true places.
+    tracked = skinning_loss(source, unheld, unheld, target, corresponded=True)
+    assert torch.isclose(tracked, (source - target).norm(dim=-1).mean(), atol=1e-6)
+    assert skinning_loss(source, held_rest, held_posed, target, corresponded=True) < 0.01
 
     outputs = {"logits": torch.zeros(1, 4), "grid_weights": torch.ones(1, 8), "blobs": held_posed,
                "source": {"blobs": held_rest}}
@@ -225,6 +229,8 @@ def test_skin_term_asks_for_a_blob_on_a_part_that_moves_on_its_own():
     assert torch.isclose(with_skin["loss"], paper["loss"] + 2.0 * held)
     with pytest.raises(ValueError, match="source"):
         canor_loss(outputs, occupancy, grid_occupancy, 0.1, surface=target, lambda_skin=2.0)
+    at_tracks = canor_loss(outputs, occupancy, grid_occupancy, 0.1, lambda_skin=2.0, tracks=(source, target))
+    assert torch.isclose(at_tracks["skin"], skinning_loss(source, held_rest, held_posed, target, corresponded=True))
 
 
 def test_turn_term_is_zero_for_blobs_that_turn_with_the_body_and_grows_with_the_error():

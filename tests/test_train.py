@@ -155,6 +155,9 @@ def test_skin_term_trains_and_is_logged(tmp_path, cache):
     skin = [float(ln.split(", skin ")[1].split(")")[0]) for ln in lines if ln.startswith("[train] step")]
     assert len(skin) == 8 and all(np.isfinite(skin)) and min(skin) > 0
     assert np.mean(skin[-3:]) < np.mean(skin[:3]), skin
+    # Tracks are points of one animated mesh: procedural sequences (meshed per frame) have none.
+    with pytest.raises(ValueError, match="skin_tracks"):
+        train(small(tmp_path / "b", cache, lambda_skin=1.0, skin_tracks=64), log=lambda *a: None)
 
 
 @pytest.mark.skipif(not FOX.exists(), reason="shared data not present")

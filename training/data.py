@@ -72,6 +72,10 @@ class SequenceSamples:
     grid_occ: np.ndarray
     center: np.ndarray  # (3,) the normalization, to go back to object space
     extent: float
+    # (T, S, 3) or None: surface points that keep their place on the mesh across the frames (one
+    # face and barycentric point each, drawn once), for sequences of one animated mesh. Made from
+    # the mesh at load time (``surface_tracks``), never cached. See TrainConfig.lambda_skin.
+    tracks: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -80,7 +84,8 @@ class SequenceSamples:
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, **{k: v for k, v in self.__dict__.items() if k != "name"}, name=np.array(self.name))
+        np.savez(tmp, **{k: v for k, v in self.__dict__.items() if k not in ("name", "tracks")},
+                 name=np.array(self.name))
         os.replace(tmp, path)
 
     @classmethod
@@ -236,7 +241,7 @@ class PairSampler:
     def __init__(self, sequences: Sequence[SequenceSamples], n_points: int, n_queries: int, seed: int = 0,
                  mixed: int = 0, mix_share: float = 0.25, stretch: float = 0.0, turn: float = 0.0,
                  turn_share: float = 0.5,
-                 grid: tuple[int, float] = (SampleSpec.grid_res, SampleSpec.half_extent)):
+                 grid: tuple[int, float] = (SampleSpec.grid_res, SampleSpec.half_extent), tracks: int = 0):
         """Pairs are drawn from the sequences in proportion to their frames; with ``mixed`` > 0
         the last ``mixed`` sequences (another category's, mixed in) make up a share
         ``mix_share`` of the pairs, the others the rest, each group in proportion to its frames.
@@ -249,7 +254,10 @@ class PairSampler:
         turn: a body lying on its side is rare in the clips); the batch then also holds each
         pair's ``turn`` (B, 3, 3) and ``turn_centre`` (B, 3) (the identity and zero for a pair
         left upright), for ``training.losses.turn_consistency_loss``. ``grid``: the voxel grid's
-        resolution and half-extent, whose occupancy fractions are resampled under either map."""
+        resolution and half-extent, whose occupancy fractions are resampled under either map.
+        ``tracks`` > 0: the batch also holds that many of the sequence's ``surface_tracks`` in the
+        source frame and the same points in the target frame, ``track_source`` / ``track_target``
+        (B, tracks, 3), under the pair's maps (every sequence must have tracks)."""
         if not 0.0 <= stretch < 1.0:
             raise ValueError(f"stretch must be in [0, 1); got {stretch!r}")
         if not 0.0 <= turn <= 180.0:
@@ -277,6 +285,14 @@ class PairSampler:
         self.weights = weights / weights.sum()
         self.rng = np.random.default_rng(seed)
         self.stretch, self.turn, self.turn_share, self.grid = stretch, turn, turn_share, grid
+        missing = [s.name for s in self.sequences if tracks and s.tracks is None]
+        if missing:
+            raise ValueError(f"surface tracks asked for, but {len(missing)} sequences have none (e.g. {missing[0]}): "
+                             "only sequences of one animated mesh have them")
+        if tracks and tracks > min(s.tracks.shape[1] for s in self.sequences):
+            raise ValueError(f"{tracks} tracks per pair exceed the {min(s.tracks.shape[1] for s in self.sequences)} "
+                             "a sequence keeps")
+        self.tracks = tracks
 
     def state(self) -> dict:
         return self.rng.bit_generator.state
@@ -298,10 +314,15 @@ class PairSampler:
             out["queries"].append(np.concatenate([seq.uniform[m2, iu], seq.near[m2, inn]]))
             out["occupancy"].append(np.concatenate([seq.uniform_occ[m2, iu], seq.near_occ[m2, inn]]))
             out["grid_occupancy"].append(seq.grid_occ[m2])
+            if self.tracks:  # drawn after the pair's other samples: a run without tracks draws as before
+                it = rng.choice(seq.tracks.shape[1], self.tracks, replace=False)
+                out.setdefault("track_source", []).append(seq.tracks[m, it])
+                out.setdefault("track_target", []).append(seq.tracks[m2, it])
             if self.stretch:
                 a = np.diag(stretch_factors(out["source"][-1][:, :3], self.stretch, rng))
-                for key in ("source", "target"):
-                    out[key][-1] = map_samples(out[key][-1], a)
+                for key in ("source", "target", "track_source", "track_target"):
+                    if key in out:
+                        out[key][-1] = map_samples(out[key][-1], a)
                 out["queries"][-1] = map_samples(out["queries"][-1], a)
                 out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], a, np.zeros(3), *self.grid)
             if self.turn:
@@ -311,6 +332,8 @@ class PairSampler:
                     pts = out["target"][-1][:, :3]
                     c = 0.5 * (pts.min(0) + pts.max(0))
                     out["target"][-1] = map_samples(out["target"][-1], r, c)
+                    if "track_target" in out:
+                        out["track_target"][-1] = map_samples(out["track_target"][-1], r, c)
                     out["queries"][-1] = map_samples(out["queries"][-1], r, c)
                     out["grid_occupancy"][-1] = map_grid(out["grid_occupancy"][-1], r, c, *self.grid)
                 out.setdefault("turn", []).append(r)  # the identity for a pair left upright
@@ -359,6 +382,23 @@ def map_grid(grid_occ: np.ndarray, a: np.ndarray, centre: np.ndarray, res: int, 
     back = (centres - centre) @ np.linalg.inv(a).T + centre
     index = ((back + half_extent) / step - 0.5).T  # (3, res³) in the 'ij' cell order
     return map_coordinates(grid_occ.reshape(res, res, res), index, order=1, mode="constant", cval=0.0)
+
+
+def surface_tracks(seq, norm: Normalization, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` points on an animated mesh (``training.mesh_io.MeshSequence``) followed through its
+    frames: faces drawn by their area in the first frame, a uniform barycentric point in each,
+    the same face and point in every frame. Normalized space (``norm``). The animation's own
+    correspondence (the skin is not read). Shapes: -> (T, n, 3) float32"""
+    rng = np.random.default_rng([seed, zlib.crc32(seq.name.encode()), 7])
+    v0 = seq.vertices[0].astype(np.float64)[seq.faces]  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(v0[:, 1] - v0[:, 0], v0[:, 2] - v0[:, 0]), axis=1)
+    face = rng.choice(len(area), n, p=area / area.sum())
+    u, w = rng.random((2, n))
+    flip = u + w > 1.0
+    u, w = np.where(flip, 1.0 - u, u), np.where(flip, 1.0 - w, w)
+    bary = np.stack([1.0 - u - w, u, w], -1)  # (n, 3)
+    corners = seq.vertices[:, seq.faces[face]].astype(np.float64)  # (T, n, 3, 3)
+    return norm.to_normalized(np.einsum("tnij,ni->tnj", corners, bary)).astype(np.float32)
 
 
 def mesh_sequence_samples(seq, spec: SampleSpec, seed: int = 0) -> SequenceSamples:
@@ -416,11 +456,11 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
 def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str] = (), frame_step: int = 1,
                        max_frames: int | None = None, spec: SampleSpec | None = None,
                        test_clips: int | None = None, seen_test: bool = True,
-                       cache_dir: str | os.PathLike | None = "runs/cache", log: Callable[[str], None] = print
-                       ) -> tuple[CategoryData, dict[str, list]]:
+                       cache_dir: str | os.PathLike | None = "runs/cache", log: Callable[[str], None] = print,
+                       tracks: int = 0) -> tuple[CategoryData, dict[str, list]]:
     """A category folder of real sequences, preprocessed (cached per sequence and settings)
     and split (``split_mesh_sequences``). Returns the sample pools and the mesh sequences of
-    each split."""
+    each split. ``tracks`` > 0: each sequence also gets that many ``surface_tracks``."""
     from .mesh_io import iter_category
 
     spec = spec or SampleSpec()
@@ -440,7 +480,11 @@ def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str]
             digest = hashlib.sha256(seq.vertices.tobytes() + seq.faces.tobytes()).hexdigest()[:16]
             path = (Path(cache_dir) / f"mesh-{spec.key()}" / f"{seq.name.replace('/', '--')}-{digest}.npz"
                     if cache_dir is not None else None)
-            splits[split].append(cached(path, lambda seq=seq: mesh_sequence_samples(seq, spec)))
+            samples = cached(path, lambda seq=seq: mesh_sequence_samples(seq, spec))
+            if tracks:
+                norm = Normalization(tuple(float(c) for c in samples.center), float(samples.extent))
+                samples.tracks = surface_tracks(seq, norm, tracks)
+            splits[split].append(samples)
             done += 1
             if done % 10 == 0 or done == n_used:
                 log(f"[data] {done}/{n_used} sequences ready")

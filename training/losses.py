@@ -37,16 +37,20 @@ def surface_reach_loss(surface: torch.Tensor, centres: torch.Tensor) -> torch.Te
 
 
 def skinning_loss(source: torch.Tensor, rest: Blobs, posed: Blobs, target: torch.Tensor,
-                  c: float = 1.0) -> torch.Tensor:
-    """L_skin: the symmetric Chamfer distance (mean nearest distances, both ways) between the
-    source frame's surface samples carried to the target's pose by blob skinning (their rest
-    kernel weights over the source's blobs, each blob's motion to ``posed``) and the target
-    frame's surface samples. The two frames are one shape in two poses; no correspondence is
-    needed. A part that moves on its own (a forearm) is carried right only by a blob of its
-    own, so the term asks for one there, where the area-weighted terms give its share of the
-    surface (1.5 % of a character's) to the head. It is also what blob skinning, and so the
-    add-on's bake, gets right. Shapes: source, target (B, N, 3), rest / posed (B, K) -> ()"""
+                  c: float = 1.0, corresponded: bool = False) -> torch.Tensor:
+    """L_skin: how far blob skinning carries the source frame's surface points from where the
+    target frame has them: the source points moved by their rest kernel weights over the
+    source's blobs and each blob's motion to ``posed``, against ``target``. With
+    ``corresponded`` the two are the same points of one animated mesh (``surface_tracks``) and
+    the term is their mean distance; else two draws of the surface, and it is the symmetric
+    Chamfer distance (mean nearest distances, both ways), whose floor is the draws' spacing.
+    A part that moves on its own (a forearm) is carried right only by a blob of its own, so the
+    term asks for one there, where the area-weighted terms give its share of the surface (1.5 %
+    of a character's) to the head. It is also what blob skinning, and so the add-on's bake, gets
+    right. Shapes: source, target (B, N, 3), rest / posed (B, K) -> ()"""
     carried = carry_points(source, skinning_weights(source, rest, c), rest, posed)  # (B, N, 3)
+    if corresponded:
+        return (carried - target).norm(dim=-1).mean()
     d = torch.cdist(carried, target)  # (B, N, N)
     return 0.5 * (d.min(-1).values.mean() + d.min(-2).values.mean())
 
@@ -70,7 +74,8 @@ def turn_consistency_loss(turned: Blobs, upright: Blobs, turn: torch.Tensor, cen
 def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Tensor,
                lambda_vox: float, lambda_cover: float = 0.0, lambda_reach: float = 0.0,
                surface: torch.Tensor | None = None, lambda_skin: float = 0.0,
-               source: torch.Tensor | None = None, kernel_c: float = 1.0) -> dict[str, torch.Tensor]:
+               source: torch.Tensor | None = None, kernel_c: float = 1.0,
+               tracks: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
     """L = L_recon + λ_vox · L_vox (+ λ_cover · L_cover), with the terms for logging.
 
     L_cover (a deviation, off at 0) is L_vox's cosine taken at the training queries instead of
@@ -81,8 +86,10 @@ def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Ten
     L_reach (a deviation, off at 0; ``surface_reach_loss``) needs ``surface``, the target
     frame's surface samples (B, N, 3), whose pose the blobs of ``outputs`` carry.
 
-    L_skin (a deviation, off at 0; ``skinning_loss``) needs ``surface`` and ``source``, the
-    source frame's surface samples (B, N, 3), skinned with the source's blobs (``kernel_c``).
+    L_skin (a deviation, off at 0; ``skinning_loss``) is taken at ``tracks``, the same surface
+    points in the source and the target frame ((B, S, 3) each), when given; else at ``source``,
+    the source frame's surface samples (B, N, 3), against ``surface``. Skinned with the source's
+    blobs (``kernel_c``).
     """
     recon = reconstruction_loss(outputs["logits"], occupancy)
     vox = voxel_weight_loss(outputs["grid_weights"], grid_occupancy)
@@ -99,9 +106,11 @@ def canor_loss(outputs: dict, occupancy: torch.Tensor, grid_occupancy: torch.Ten
         loss = loss + lambda_reach * reach
         terms["reach"] = reach
     if lambda_skin:
-        if surface is None or source is None:
-            raise ValueError("lambda_skin needs the source's and the target's surface samples")
-        skin = skinning_loss(source, outputs["source"]["blobs"], outputs["blobs"], surface, kernel_c)
+        if tracks is None and (surface is None or source is None):
+            raise ValueError("lambda_skin needs the source's and the target's surface samples (or tracks)")
+        a, b = tracks if tracks is not None else (source, surface)
+        skin = skinning_loss(a, outputs["source"]["blobs"], outputs["blobs"], b, kernel_c,
+                             corresponded=tracks is not None)
         loss = loss + lambda_skin * skin
         terms["skin"] = skin
     return {"loss": loss, **terms}

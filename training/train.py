@@ -78,6 +78,10 @@ class TrainConfig:
     # target's pose by blob skinning and the target's (a deviation; 0 = off): see
     # training.losses.skinning_loss.
     lambda_skin: float = 0.0
+    # L_skin at this many surface tracks per pair (points followed through the frames of one
+    # animated mesh, training.data.surface_tracks: the mean distance of each from its true place)
+    # instead of the Chamfer distance of two draws (0). Real mesh sequences only.
+    skin_tracks: int = 0
     # Stretch augmentation (a deviation; 0 = off): each training pair is stretched along x, y, z
     # by factors in [1 - stretch, 1 + stretch], a new identity for real data with few of them; see
     # training.data.PairSampler.
@@ -285,6 +289,9 @@ def validate(model: CanorModel, data: CategoryData, cfg: TrainConfig, device) ->
     return {"val_iou": float(np.mean(ious)), "val_iou_unchanged": float(np.mean(unchanged))}
 
 
+TRACK_POOL = 2048  # surface tracks kept per sequence (skin_tracks draws from them)
+
+
 def load_data(cfg: TrainConfig, log=print) -> CategoryData:
     spec = SampleSpec(normals=cfg.model_config().point_normals)
     if cfg.mix_category is not None:
@@ -292,10 +299,14 @@ def load_data(cfg: TrainConfig, log=print) -> CategoryData:
             raise ConfigError("mix_category mixes procedural identities into real data: set data_dir too")
         if not 0.0 < cfg.mix_share < 1.0:
             raise ConfigError(f"mix_share must be in (0, 1); got {cfg.mix_share!r}")
+    if cfg.skin_tracks and (not cfg.lambda_skin or not cfg.data_dir or cfg.mix_category is not None):
+        raise ConfigError("skin_tracks takes L_skin at points followed through one animated mesh: it needs "
+                          "lambda_skin > 0 and real mesh sequences (data_dir, no mix_category)")
     if cfg.data_dir:
         data, _ = load_mesh_category(cfg.data_dir, cfg.test_identities, cfg.frame_step, cfg.max_frames,
                                      spec=spec, test_clips=cfg.test_clips, seen_test=cfg.test_seen_clips,
-                                     cache_dir=cfg.cache_dir, log=log)
+                                     cache_dir=cfg.cache_dir, log=log,
+                                     tracks=max(TRACK_POOL, cfg.skin_tracks) if cfg.skin_tracks else 0)
         if cfg.mix_category is not None:
             mixed = load_procedural(cfg.mix_category, cfg.mix_identities, cfg.sequences_per_identity,
                                     cfg.max_frames, spec=spec, cache_dir=cfg.cache_dir,
@@ -379,7 +390,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
     sampler = PairSampler(data.splits["train"], model_cfg.n_points, cfg.n_queries, seed=cfg.seed + 1000 * env.rank,
                           mixed=data.mixed, mix_share=cfg.mix_share, stretch=cfg.stretch, turn=cfg.turn,
                           turn_share=cfg.turn_share,
-                          grid=(model_cfg.grid_res, model_cfg.half_extent))
+                          grid=(model_cfg.grid_res, model_cfg.half_extent), tracks=cfg.skin_tracks)
     history: list[dict] = []
     step = 0
     if resuming:
@@ -429,7 +440,8 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         outputs = {k: (v.float() if isinstance(v, torch.Tensor) else v) for k, v in outputs.items()}
         terms = canor_loss(outputs, batch["occupancy"], batch["grid_occupancy"], cfg.lambda_vox,
                            cfg.lambda_cover, cfg.lambda_reach, batch["target"][..., :3],
-                           cfg.lambda_skin, batch["source"][..., :3], model_cfg.kernel_c)
+                           cfg.lambda_skin, batch["source"][..., :3], model_cfg.kernel_c,
+                           (batch["track_source"], batch["track_target"]) if cfg.skin_tracks else None)
         if cfg.lambda_turn:
             terms["turn"] = turn_term(model, outputs["target"]["blobs"], batch, cfg)
             terms["loss"] = terms["loss"] + cfg.lambda_turn * terms["turn"]
