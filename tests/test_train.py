@@ -180,3 +180,11 @@ def test_mixed_procedural_identities_join_only_the_real_training_pairs(tmp_path,
     for bad in ({"data_dir": None}, {"mix_share": 1.0}):
         with pytest.raises(ConfigError, match="mix"):
             load_data(small(tmp_path, cache, **{"data_dir": str(folder), "mix_category": "fish", **bad}))
+    # The real clips alone carry surface tracks, and L_skin trains at them (logged as `skin`).
+    tracked = small(tmp_path / "t", cache, data_dir=str(folder), frame_step=8, max_frames=3, lambda_skin=1.0,
+                    skin_tracks=128, steps=3, ckpt_every=3, eval_every=3, log_every=1)
+    assert all(s.tracks is not None and s.tracks.shape[1:] == (2048, 3)
+               for split in load_data(tracked, log=lambda *a: None).splits.values() for s in split)
+    lines = []
+    assert train(tracked, log=lines.append)["step"] == 3
+    assert sum(", skin " in ln for ln in lines if ln.startswith("[train] step")) == 3
