@@ -302,3 +302,5 @@ def test_the_card_names_each_loss_deviation_only_when_it_is_on():
     assert "`lambda_cover` = 0.5" in line and "`lambda_reach` = 1.0" in line
     assert "lambda_reach" not in deviations({}, {"lambda_cover": 0.5, "lambda_reach": 0.0})
     assert "`lambda_skin` = 3.0" in deviations({}, {"lambda_skin": 3.0}) and "lambda_skin" not in line
+    assert "Chamfer" in deviations({}, {"lambda_skin": 3.0})
+    assert "1024 points a pair" in deviations({}, {"lambda_skin": 3.0, "skin_tracks": 1024})

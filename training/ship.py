@@ -210,10 +210,13 @@ def deviations(model_config: dict, train_config: dict | None = None) -> str:
                    "the surface samples to the nearest blob centre, so that thin parts draw blobs of their own; "
                    "ablation in docs/experiments/2026-12-14-reach-term.md)")
     if (train_config or {}).get("lambda_skin"):
-        out.append(f"a skinning term (`lambda_skin` = {train_config['lambda_skin']}: the Chamfer distance between "
-                   "the source frame's surface samples carried to the target's pose by blob skinning and the "
-                   "target's samples, so that a part that moves on its own draws a blob of its own; "
-                   "ablation in docs/experiments/2026-12-14-characters.md)")
+        tracked = train_config.get("skin_tracks")
+        out.append(f"a skinning term (`lambda_skin` = {train_config['lambda_skin']}: the source frame's surface "
+                   "points carried to the target's pose by blob skinning, against where the target has them: "
+                   + (f"{tracked} points a pair followed through the clip's frames (`skin_tracks`), their mean "
+                      "distance from their true places" if tracked else
+                      "the Chamfer distance to the target's own samples")
+                   + "; ablation in docs/experiments/2026-12-14-characters.md)")
     if (train_config or {}).get("stretch"):
         out.append(f"stretch augmentation (`stretch` = {train_config['stretch']}: each training pair is stretched "
                    "along x, y and z by its own factors, a new identity; "
