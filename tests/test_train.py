@@ -114,8 +114,12 @@ def test_warm_start_continues_a_finished_run_and_records_it(tmp_path, cache):
     assert build_config("test", overrides=parse_overrides(shlex.split(command)[5:])) == small(tmp_path / "a", cache)
     # Resuming the warm-started run resumes it (even with the parent gone); it does not start over.
     ckpt_a.unlink()
-    again = train(cfg_b, log=lambda *a: None)
+    lines = []
+    again = train(cfg_b, log=lines.append)
     assert again["weights_sha256"] == second["weights_sha256"] and again["step_losses"] == []
+    # A finished run is returned without loading its data, with its whole learning curve.
+    assert not any(ln.startswith("[data]") for ln in lines) and any("nothing to train" in ln for ln in lines)
+    assert again["history"] == second["history"]
     assert load_checkpoint(tmp_path / "b" / "run" / "checkpoint.safetensors")[1]["init_from"] == parent
 
 

@@ -358,16 +358,19 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         raise ConfigError("lambda_turn needs turned pairs: set turn (degrees) above 0")
     torch.manual_seed(cfg.seed)
 
-    if ckpt_path.exists() and not state_path.exists():
-        # A checkpoint alone (e.g. a bundled model put back into its run's folder to measure its
-        # card again): a finished run of this config is returned as it is, without its data;
-        # anything else in its place is never overwritten.
+    if ckpt_path.exists():
+        # A finished run of this config (or its checkpoint alone, e.g. a bundled model put back
+        # into its run's folder to measure its card again) is returned as it is, without loading
+        # its data; a checkpoint alone that is anything else is never overwritten.
         saved, meta = load_checkpoint(ckpt_path)
         if meta.get("step") == cfg.steps and _same_run(saved, meta, cfg, model_cfg):
             env.close()
             say(f"[train] {ckpt_path} is a finished run of this config ({cfg.steps} steps); nothing to train")
-            return {"step": cfg.steps, "checkpoint": str(ckpt_path), "history": meta.get("history", []),
+            history = (read_train_state(state_path)[1]["extra"]["history"] if state_path.exists()
+                       else meta.get("history", []))
+            return {"step": cfg.steps, "checkpoint": str(ckpt_path), "history": history,
                     "weights_sha256": weights_digest(saved), "step_losses": []}
+    if ckpt_path.exists() and not state_path.exists():
         raise ConfigError(f"{ckpt_path} holds a checkpoint without its training state "
                           f"({state_path.name}) that is not a finished run of this config; it is not "
                           f"overwritten: use a new out_dir (init_from={ckpt_path} starts from its weights)")
