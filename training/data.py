@@ -285,13 +285,14 @@ class PairSampler:
         self.weights = weights / weights.sum()
         self.rng = np.random.default_rng(seed)
         self.stretch, self.turn, self.turn_share, self.grid = stretch, turn, turn_share, grid
-        missing = [s.name for s in self.sequences if tracks and s.tracks is None]
-        if missing:
-            raise ValueError(f"surface tracks asked for, but {len(missing)} sequences have none (e.g. {missing[0]}): "
-                             "only sequences of one animated mesh have them")
-        if tracks and tracks > min(s.tracks.shape[1] for s in self.sequences):
-            raise ValueError(f"{tracks} tracks per pair exceed the {min(s.tracks.shape[1] for s in self.sequences)} "
-                             "a sequence keeps")
+        if tracks:
+            missing = [s.name for s in self.sequences if s.tracks is None]
+            if missing:
+                raise ValueError(f"surface tracks asked for, but {len(missing)} sequences have none "
+                                 f"(e.g. {missing[0]}): only sequences of one animated mesh have them")
+            kept = min(s.tracks.shape[1] for s in self.sequences)
+            if tracks > kept:
+                raise ValueError(f"{tracks} tracks per pair exceed the {kept} a sequence keeps")
         self.tracks = tracks
 
     def state(self) -> dict:

@@ -74,9 +74,9 @@ class TrainConfig:
     # λ of L_reach, the mean distance from the target's surface samples to the nearest blob
     # centre (a deviation; 0 = off): see training.losses.surface_reach_loss.
     lambda_reach: float = 0.0
-    # λ of L_skin, the Chamfer distance between the source's surface samples carried to the
-    # target's pose by blob skinning and the target's (a deviation; 0 = off): see
-    # training.losses.skinning_loss.
+    # λ of L_skin, how far blob skinning carries the source's surface points from where the
+    # target has them (a deviation; 0 = off): at skin_tracks, or a Chamfer distance between two
+    # draws; see training.losses.skinning_loss.
     lambda_skin: float = 0.0
     # L_skin at this many surface tracks per pair (points followed through the frames of one
     # animated mesh, training.data.surface_tracks: the mean distance of each from its true place)
@@ -226,6 +226,15 @@ def weights_digest(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
+def run_history(ckpt_path: Path, meta: dict) -> list[dict]:
+    """A checkpoint's learning curve: from its run folder's training state when it is there
+    (checkpoints of older runs kept only the last entry), else from its metadata."""
+    state_path = Path(ckpt_path).with_name("train_state.safetensors")
+    if state_path.exists():
+        return read_train_state(state_path)[1]["extra"]["history"]
+    return meta.get("history", [])
+
+
 # Model config fields a warm start may change: none of the weights depends on them.
 WARM_START_FREE = ("n_points",)
 
@@ -243,10 +252,7 @@ def warm_start_record(init_from: str, model_cfg: CanorConfig) -> dict[str, Any]:
     if saved.cfg.replace(**{k: getattr(model_cfg, k) for k in WARM_START_FREE}) != model_cfg:
         raise ConfigError(f"init_from={init_from}: its model config {saved.cfg.to_dict()} differs from this run's "
                          f"{model_cfg.to_dict()}; set the same preset and model overrides")
-    history = meta.get("history", [])
-    state_path = Path(path).with_name("train_state.safetensors")
-    if state_path.exists():  # checkpoints of older runs kept only the last entry; the run folder has it all
-        history = read_train_state(state_path)[1]["extra"]["history"]
+    history = run_history(path, meta)
     record = {"checkpoint": str(init_from), "weights_sha256": weights_digest(saved), "step": meta.get("step"),
               "category": meta.get("category"), "train_config": meta.get("train_config"),
               "hardware": meta.get("hardware"), "history": history, "state_dict": saved.state_dict()}
@@ -366,9 +372,7 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         if meta.get("step") == cfg.steps and _same_run(saved, meta, cfg, model_cfg):
             env.close()
             say(f"[train] {ckpt_path} is a finished run of this config ({cfg.steps} steps); nothing to train")
-            history = (read_train_state(state_path)[1]["extra"]["history"] if state_path.exists()
-                       else meta.get("history", []))
-            return {"step": cfg.steps, "checkpoint": str(ckpt_path), "history": history,
+            return {"step": cfg.steps, "checkpoint": str(ckpt_path), "history": run_history(ckpt_path, meta),
                     "weights_sha256": weights_digest(saved), "step_losses": []}
     if ckpt_path.exists() and not state_path.exists():
         raise ConfigError(f"{ckpt_path} holds a checkpoint without its training state "
