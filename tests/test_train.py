@@ -192,3 +192,17 @@ def test_mixed_procedural_identities_join_only_the_real_training_pairs(tmp_path,
     lines = []
     assert train(tracked, log=lines.append)["step"] == 3
     assert sum(", skin " in ln for ln in lines if ln.startswith("[train] step")) == 3
+
+
+def test_train_command_runs_a_config_recorded_with_a_field_since_removed(tmp_path):
+    from training.ship import train_command
+
+    recorded = {**build_config("test", overrides={"steps": 7}).to_dict(), "gone_knob": 0.0}
+    recorded = json.loads(json.dumps(recorded))  # as a checkpoint records it
+    command = train_command(recorded, "run 2: 7 steps")
+    line, comment = command.split("  # ")
+    assert comment == "run 2: 7 steps; recorded, no longer a field: gone_knob=0.0"
+    # The line itself parses with this version and builds the config that was recorded.
+    assert build_config("test", overrides=parse_overrides(shlex.split(line)[5:])) == build_config(
+        "test", overrides={"steps": 7})
+    assert train_command(json.loads(json.dumps(build_config("test").to_dict()))) == "python -m training.train --preset test"

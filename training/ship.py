@@ -152,14 +152,21 @@ def training_chain(meta: dict, history: list[dict]) -> list[dict]:
                     "hardware": meta.get("hardware")}]
 
 
-def train_command(train_config: dict) -> str:
+def train_command(train_config: dict, note: str = "") -> str:
     """The ``python -m training.train`` command that runs a config: its preset plus every
-    field that differs from the preset's value."""
+    field that differs from the preset's value, then ``note`` as a comment. A field this
+    version's ``TrainConfig`` no longer has (a run recorded by an older commit) cannot be
+    passed, so it goes in the comment too, and the command still runs."""
     preset = train_config.get("preset", "tiny")
     defaults = json.loads(json.dumps(build_config(preset).to_dict()))  # as a checkpoint records it (lists)
-    args = [f"{k}={v if isinstance(v, str) else json.dumps(v, separators=(',', ':'))}"
-            for k, v in train_config.items() if k != "preset" and defaults.get(k) != v]
-    return "python -m training.train " + shlex.join(["--preset", preset, *args])
+
+    def arg(k: str, v) -> str:
+        return f"{k}={v if isinstance(v, str) else json.dumps(v, separators=(',', ':'))}"
+
+    args = [arg(k, v) for k, v in train_config.items() if k != "preset" and k in defaults and defaults[k] != v]
+    gone = [arg(k, v) for k, v in train_config.items() if k != "preset" and k not in defaults]
+    comment = "; ".join(filter(None, [note, f"recorded, no longer a field: {' '.join(gone)}" if gone else ""]))
+    return "python -m training.train " + shlex.join(["--preset", preset, *args]) + (f"  # {comment}" if comment else "")
 
 
 def _learning_curve(chain: list[dict]) -> str:
@@ -300,8 +307,8 @@ def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict
     warm = ""
     if len(chain) > 1:
         steps = " + ".join(str(r["train_config"]["steps"]) for r in chain)
-        earlier = "\n".join(f"{train_command(r['train_config'])}  # run {i}: {r['train_config']['steps']} steps"
-                             f"{', weights ' + r['weights_sha256'][:12] if r.get('weights_sha256') else ''}"
+        earlier = "\n".join(train_command(r["train_config"], f"run {i}: {r['train_config']['steps']} steps"
+                                           + (f", weights {r['weights_sha256'][:12]}" if r.get("weights_sha256") else ""))
                              for i, r in enumerate(chain[:-1], 1))
         warm = f"""
 It continues earlier runs (warm start, `init_from`; {steps} steps in all). They were made by:
