@@ -80,7 +80,7 @@ def main() -> None:
                 tag = f"{res}³{' fitted' if fit else ''}"
                 t0 = time.perf_counter()
                 with torch.no_grad():
-                    side = fitted_bound(field, res, bound, MESH_SLOPE)[0] if fit else bound
+                    side = (fitted_bound(field, res, bound, MESH_SLOPE)[0] or bound) if fit else bound
                     lattice = coarse_to_fine_lattice(field, res, side, lipschitz=MESH_SLOPE)
                 plain = lattice_to_mesh(lattice)
                 seconds[f"{tag} lattice"] = seconds.get(f"{tag} lattice", 0.0) + time.perf_counter() - t0

@@ -130,7 +130,7 @@ def main() -> None:
         with torch.no_grad():
             decoded = rigger.field(rigger.decode(rig, pose, args.draws))
             if args.fit:  # the lattice Rigger.repose meshes (MESH_FIT)
-                bound = fitted_bound(decoded, args.resolution, bound, MESH_SLOPE)[0]
+                bound = fitted_bound(decoded, args.resolution, bound, MESH_SLOPE)[0] or bound
             dense = dense_lattice(decoded, args.resolution, bound)
         truth = crossing_cells(torch.from_numpy(dense.values)).numpy()
         print(f"\n{model} {seq.name} frame {target}, cube of half-side {bound:.4f}: {truth.sum()} surface cells, "

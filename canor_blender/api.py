@@ -553,10 +553,13 @@ def _blend_path(path: Path) -> str:
 class BakeStep(NamedTuple):
     """Where a bake stands (``bake_steps`` yields one after each frame): ``done`` of ``total``
     frames of its ``phase``, ``FRAMES`` (tracked, or decoded and meshed) or, first in a neural
-    remesh, ``FITTING`` (each frame's decoded shape measured for the one lattice they share)."""
+    remesh, ``FITTING`` (each frame's decoded shape measured for the one lattice they share).
+    ``share``: how much of the whole bake is done, every phase counted (0 to 1, never going back:
+    what a progress bar shows; each phase's frames weigh alike)."""
     phase: str
     done: int
     total: int
+    share: float
 
 
 FRAMES, FITTING = "frames", "fitting the lattice"
@@ -605,7 +608,7 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
             for i, f in enumerate(frames):
                 with _at_frame(scene, f):
                     results.append(move(read_pose(root, blobs, update=False)))
-                yield BakeStep(FRAMES, i + 1, len(frames))
+                yield BakeStep(FRAMES, i + 1, len(frames), (i + 1) / len(frames))
         else:
             poses, bound = [], None
             if MESH_FIT:
@@ -613,13 +616,13 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
                     with _at_frame(scene, f):
                         poses.append(read_pose(root, blobs, update=False))
                         fitted = rigger.mesh_bound(rig, poses[-1], resolution)
-                    bound = fitted if bound is None else max(bound, fitted)
-                    yield BakeStep(FITTING, i + 1, len(frames))
+                    bound = fitted if bound is None else max(bound, fitted)  # 0.0: nothing decoded
+                    yield BakeStep(FITTING, i + 1, len(frames), (i + 1) / (2 * len(frames)))
             for i, f in enumerate(frames):
                 with _at_frame(scene, f):
                     pose = poses[i] if poses else read_pose(root, blobs, update=False)
                     results.append(rigger.repose(rig, pose, resolution=resolution, bound=bound, fit=False))
-                yield BakeStep(FRAMES, i + 1, len(frames))
+                yield BakeStep(FRAMES, i + 1, len(frames), (len(poses) + i + 1) / (len(poses) + len(frames)))
     finally:
         scene.frame_set(current)
     if mode == "KEEP":

@@ -190,8 +190,8 @@ class CANOR_OT_bake(bpy.types.Operator):
         except Exception as exc:  # noqa: BLE001
             self._finish(context)
             return _fail(self, exc)
-        context.window_manager.progress_update(step.done)
-        context.scene.canor.progress = int(100 * step.done / step.total)
+        context.window_manager.progress_update(step.share * self._total)
+        context.scene.canor.progress = int(100 * step.share)
         what = "frame" if step.phase == api.FRAMES else f"{step.phase}, frame"
         context.workspace.status_text_set(f"CANOR bake: {what} {step.done}/{step.total} (Esc to cancel)")
         return {"RUNNING_MODAL"}

@@ -654,7 +654,8 @@ class Rigger:
         the smallest about the origin that holds its decoded surface (``meshing.fitted_bound``).
         A sequence meshed in the largest of its frames' (``repose(..., bound=..., fit=False)``)
         keeps one lattice for all of them, so what does not move comes out as the same
-        triangles in every frame instead of re-cut by a cube that follows what moves."""
+        triangles in every frame instead of re-cut by a cube that follows what moves.
+        0.0 where the pose decodes no surface (that frame needs no room)."""
         field = self.field(self.decode(rig, pose, draws))
         return fitted_bound(field, resolution, self.cfg.half_extent, slope)[0]
 

@@ -98,9 +98,10 @@ def fitted_bound(field: Field, res: int, bound: float, lipschitz: float | None =
     lattice to spare at each face. -> (half-side, queries made: for coarse-to-fine about a
     quarter of a ``res`` lattice's, the surface being a 2-D set)
 
-    ``bound`` itself when no cell holds the surface, when the half-fine lattice is inside
-    anywhere on its faces (the shape is cut by the cube: only the whole cube caps it where it
-    did), and below 16 cells.
+    ``bound`` itself when the half-fine lattice is inside anywhere on its faces (the shape is cut
+    by the cube: only the whole cube caps it where it did), and below 16 cells. 0.0 when it is
+    outside everywhere (no shape to hold: a sequence's shared lattice, the largest of its frames',
+    is then not widened by a frame that decoded nothing).
 
     A ``res`` lattice over that cube spends its cells on the shape, not on the empty room the
     decoder's cube keeps for poses: a decoded Stag at rest at 128³ fills a cube of half-side 0.56
@@ -116,8 +117,10 @@ def fitted_bound(field: Field, res: int, bound: float, lipschitz: float | None =
     faces = torch.ones_like(values, dtype=torch.bool)
     faces[1:-1, 1:-1, 1:-1] = False
     cells = surface_cells(values, bound, lipschitz).nonzero()  # (N, 3)
-    if not cells.shape[0] or bool((values[faces] > LEVEL).any()):
+    if bool((values[faces] > LEVEL).any()):
         return bound, half.n_queries
+    if not cells.shape[0]:
+        return 0.0, half.n_queries
     corners = _points_of(torch.stack([cells.min(0).values, cells.max(0).values + 1]), res // 2, bound)  # (2, 3)
     return min(bound, float(corners.abs().max()) * res / (res - 4)), half.n_queries
 
@@ -267,7 +270,8 @@ def extract_mesh(field: Field, res: int = 128, bound: float = 1.0, method: str =
         raise InputError(f"meshing method must be 'coarse_to_fine' or 'dense', got {method!r}")
     fit_queries = 0
     if fit:
-        bound, fit_queries = fitted_bound(field, res, bound, lipschitz, chunk, dense=method == "dense")
+        fitted, fit_queries = fitted_bound(field, res, bound, lipschitz, chunk, dense=method == "dense")
+        bound = fitted or bound  # no surface: the whole cube, which meshes to nothing
     if method == "coarse_to_fine":
         lattice = coarse_to_fine_lattice(field, res, bound, chunk=chunk, lipschitz=lipschitz)
     else:

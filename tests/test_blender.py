@@ -431,11 +431,50 @@ def test_a_remesh_bake_meshes_every_frame_on_one_lattice(tmp_path):
         assert len(baked.vertices) == len(expected.vertices) and len(baked.polygons) == len(expected.faces)
 
 
+def test_a_frame_that_decodes_nothing_leaves_the_remesh_lattice_fitted(tmp_path):
+    """A frame whose blobs were all moved out of the shape's reach decodes no surface: it is
+    baked as an empty frame, the other frames keep the lattice fitted to them (not the whole
+    cube), and the progress runs once from 0 to 1 over both passes."""
+    import trimesh
+
+    from canor_core import bundled_models
+
+    if "animals" not in bundled_models():
+        pytest.skip("needs the bundled animals model")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    sample = trimesh.load(bundled_models()["animals"].with_suffix(".sample.ply"), process=False)
+    sc = bpy.context.scene
+    obj = api.new_mesh_object(sc.collection, "animal", sample.vertices, sample.faces)
+    sc.frame_start, sc.frame_end = 1, 3
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
+    root = api.rig_object(obj, "animals")
+    for blob in api.blobs_of(root):  # frame 2: every blob far away; frames 1 and 3: at rest
+        rest = Vector(blob.location)
+        for frame, where in ((1, rest), (2, rest + Vector((1000.0, 0.0, 0.0))), (3, rest)):
+            blob.location = where
+            blob.keyframe_insert("location", frame=frame)
+    rigger, rig = api.load_rig(root)
+    sc.frame_set(1)
+    rest_pose = api.read_pose(root, api.blobs_of(root), update=False)
+    fitted = rigger.mesh_bound(rig, rest_pose, 64)
+    assert 0.0 < fitted < rigger.cfg.half_extent
+    expected = rigger.repose(rig, rest_pose, resolution=64, bound=fitted, fit=False)
+    steps = list(api.bake_steps(sc, root, 1, 3, "REMESH", 64))
+    shares = [s.share for s in steps]
+    assert shares == sorted(shares) and shares[-1] == 1.0 and len(set(shares)) == len(shares)
+    remesh = next(c for c in root.children if c.canor.role == "REMESH")
+    counts = {}
+    for f in (1, 2, 3):
+        sc.frame_set(f)
+        counts[f] = len(remesh.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices)
+    assert counts[2] == 0 and counts[1] == counts[3] == len(expected.vertices)
+
+
 def test_a_cancelled_bake_writes_nothing(scene, checkpoint, tmp_path):
     sc, obj = scene
     root = api.rig_object(obj, checkpoint)
     steps = api.bake_steps(sc, root, 1, 3)
-    assert next(steps) == api.BakeStep(api.FRAMES, 1, 3)
+    assert next(steps) == api.BakeStep(api.FRAMES, 1, 3, 1 / 3)
     steps.close()
     assert list(tmp_path.iterdir()) == [tmp_path / "shot.blend"] and len(obj.modifiers) == 0
     assert sc.frame_current == 1

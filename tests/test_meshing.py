@@ -178,10 +178,12 @@ def test_a_fitted_lattice_keeps_a_part_thinner_than_its_first_cells():
 
 def test_a_fitted_lattice_falls_back_to_the_whole_cube():
     inside_everywhere = lambda p: torch.ones(p.shape[0])  # noqa: E731
-    assert fitted_bound(inside_everywhere, 32, 0.75)[0] == 0.75  # no cell holds a surface
+    assert fitted_bound(inside_everywhere, 32, 0.75)[0] == 0.75  # no cell holds a surface, the cube cuts it
     assert fitted_bound(sphere_logits(0.9, (0.0, 0.0, 0.0)), 32, 0.75)[0] == 0.75  # the shape fills it
     # Inside everywhere but a ball: the shape reaches the cube's faces, where only the whole cube caps it.
     assert fitted_bound(lambda p: -sphere_logits(0.2, (0.0, 0.0, 0.0))(p), 32, 0.75)[0] == 0.75
     assert fitted_bound(sphere_logits(), 8, 0.75) == (0.75, 0)  # too coarse to fit
+    # Outside everywhere: no shape to hold (a frame that decoded nothing widens no shared lattice).
+    assert fitted_bound(lambda p: -torch.ones(p.shape[0]), 32, 0.75)[0] == 0.0
     empty, _ = extract_mesh(lambda p: -torch.ones(p.shape[0]), res=16, bound=1.0, fit=True)
     assert len(empty.vertices) == 0

@@ -205,4 +205,5 @@ def test_train_command_runs_a_config_recorded_with_a_field_since_removed(tmp_pat
     # The line itself parses with this version and builds the config that was recorded.
     assert build_config("test", overrides=parse_overrides(shlex.split(line)[5:])) == build_config(
         "test", overrides={"steps": 7})
-    assert train_command(json.loads(json.dumps(build_config("test").to_dict()))) == "python -m training.train --preset test"
+    plain = json.loads(json.dumps(build_config("test").to_dict()))
+    assert train_command(plain) == "python -m training.train --preset test"

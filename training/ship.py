@@ -307,9 +307,10 @@ def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict
     warm = ""
     if len(chain) > 1:
         steps = " + ".join(str(r["train_config"]["steps"]) for r in chain)
-        earlier = "\n".join(train_command(r["train_config"], f"run {i}: {r['train_config']['steps']} steps"
-                                           + (f", weights {r['weights_sha256'][:12]}" if r.get("weights_sha256") else ""))
-                             for i, r in enumerate(chain[:-1], 1))
+        notes = [f"run {i}: {r['train_config']['steps']} steps"
+                 + (f", weights {r['weights_sha256'][:12]}" if r.get("weights_sha256") else "")
+                 for i, r in enumerate(chain[:-1], 1)]
+        earlier = "\n".join(train_command(r["train_config"], note) for r, note in zip(chain, notes, strict=False))
         warm = f"""
 It continues earlier runs (warm start, `init_from`; {steps} steps in all). They were made by:
 
