@@ -8,8 +8,10 @@ For the first test source of each test identity of a bundled model's card (parts
 each vertex's dominant bone: measurement only), per part:
 
 * **samples**: its share of the surface samples the encoder reads (``n_points``, uniform by
-  area), and the share it would get from one sample per occupied 0.02-wide cell of the
-  normalized box (from 40,000 area samples; sampling by space instead of area);
+  area), the share it would get from one sample per occupied 0.02-wide cell of the
+  normalized box (from 40,000 area samples; sampling by space instead of area), and from the
+  outer surface only (those of 40,000 area samples with the outside within 0.005 along their
+  normal, either way, by winding number: layered shells such as hair over a skull left out);
 * **blobs**: the blob centres nearest to it (the card's "parts holding a blob");
 * **reach**: the mean distance of its samples to the nearest blob centre, and its half
   thickness there (a ray cast inward along each sample's normal to the far side of the mesh,
@@ -36,9 +38,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from canor_core import Rigger  # noqa: E402
 from canor_core.inference import Normalization, surface_samples  # noqa: E402
 from training.evaluate import run_test_sequences  # noqa: E402
+from training.geometry import winding_inside  # noqa: E402
 
 BAR = r"^(UpperArm|LowerArm|UpperLeg|LowerLeg)\.[LR]$|^Head$|^Torso$"
 CELL = 0.02
+OUTER = 0.005  # normalized units
 
 
 def half_thickness(mesh, samples: np.ndarray) -> np.ndarray:
@@ -64,6 +68,15 @@ def by_space(mesh, norm: Normalization, n: int, seed: int) -> np.ndarray:
     return dense[np.random.default_rng(seed).choice(first, min(n, len(first)), replace=False)]
 
 
+def outer(mesh, norm: Normalization, seed: int) -> np.ndarray:
+    """Of 40,000 samples by area (object space), those on the outer surface: the outside is within
+    ``OUTER`` (normalized) of the sample along its normal, on one side or the other."""
+    dense = surface_samples(mesh, 40_000, seed, normals=True)
+    step = OUTER * norm.extent * dense[:, 3:6]
+    keep = ~winding_inside(mesh, dense[:, :3] + step) | ~winding_inside(mesh, dense[:, :3] - step)
+    return dense[keep, :3]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model", help="bundled model name or checkpoint (its card's test split is read)")
@@ -80,8 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     for seq in sequences:
         sources.setdefault(seq.name.rsplit("/", 1)[0], seq.frames[0])
     wanted = re.compile(args.parts)
-    print("| identity | part | samples (area) | samples (space) | blobs | reach to a centre | half thickness |")
-    print("|---|---|---|---|---|---|---|")
+    print("| identity | part | samples (area) | samples (space) | samples (outer) | blobs | reach to a centre "
+          "| half thickness |")
+    print("|---|---|---|---|---|---|---|---|")
     totals: dict[str, list] = {}
     for name, frame in sources.items():
         if frame.part_names is None:
@@ -101,20 +115,22 @@ def main(argv: list[str] | None = None) -> int:
         thick = half_thickness(mesh, samples) / norm.extent
         part = np.array([names[i] for i in frame.part_of(samples[:, :3])])
         space = Counter(names[i] for i in frame.part_of(by_space(mesh, norm, rigger.cfg.n_points, args.seed)))
+        shell = Counter(names[i] for i in frame.part_of(outer(mesh, norm, args.seed)))
         blobs = Counter(names[i] for i in frame.part_of(norm.to_object(centres)))
         for p in (p for p in names if wanted.search(p)):
             m = part == p
-            row = [m.mean(), space[p] / sum(space.values()), blobs[p],
+            row = [m.mean(), space[p] / sum(space.values()), shell[p] / sum(shell.values()), blobs[p],
                    reach[m].mean() if m.any() else np.nan, np.nanmean(thick[m]) if m.any() else np.nan]
             totals.setdefault(p, []).append(row)
-            print(f"| {name} | {p} | {row[0]:.3f} | {row[1]:.3f} | {row[2]} | {row[3]:.3f} | {row[4]:.3f} |")
-        print(f"| {name} | (attention spread: {spread:.0f} of {rigger.cfg.n_points} points a token) | | | | | |")
-    print("\n| part (mean of identities) | samples (area) | samples (space) | blobs | reach to a centre "
-          "| half thickness |")
-    print("|---|---|---|---|---|---|")
+            print(f"| {name} | {p} | {row[0]:.3f} | {row[1]:.3f} | {row[2]:.3f} | {row[3]} | {row[4]:.3f} "
+                  f"| {row[5]:.3f} |")
+        print(f"| {name} | (attention spread: {spread:.0f} of {rigger.cfg.n_points} points a token) | | | | | | |")
+    print("\n| part (mean of identities) | samples (area) | samples (space) | samples (outer) | blobs "
+          "| reach to a centre | half thickness |")
+    print("|---|---|---|---|---|---|---|")
     for p, rows in totals.items():
         r = np.nanmean(np.array(rows, float), 0)
-        print(f"| {p} | {r[0]:.3f} | {r[1]:.3f} | {r[2]:.1f} | {r[3]:.3f} | {r[4]:.3f} |")
+        print(f"| {p} | {r[0]:.3f} | {r[1]:.3f} | {r[2]:.3f} | {r[3]:.1f} | {r[4]:.3f} | {r[5]:.3f} |")
     return 0
 
 

@@ -207,3 +207,27 @@ def test_train_command_runs_a_config_recorded_with_a_field_since_removed(tmp_pat
         "test", overrides={"steps": 7})
     plain = json.loads(json.dumps(build_config("test").to_dict()))
     assert train_command(plain) == "python -m training.train --preset test"
+
+
+def test_a_warm_start_may_add_decoder_layers_that_start_as_the_identity(tmp_path):
+    import torch
+
+    from canor_core import PRESETS, CanorModel, save_checkpoint
+    from canor_core.errors import ConfigError
+    from training.train import load_grown, warm_start_record
+
+    cfg = PRESETS["test"].replace(decoder_layers=2)
+    torch.manual_seed(0)
+    old = CanorModel(cfg).eval()
+    path = save_checkpoint(tmp_path / "old.safetensors", old, {"step": 5})
+    record = warm_start_record(str(path), cfg.replace(decoder_layers=4))
+    grown = CanorModel(cfg.replace(decoder_layers=4)).eval()
+    assert load_grown(grown, record["state_dict"]) == 2
+    source = torch.rand(2, cfg.n_points, cfg.point_channels) - 0.5
+    target, queries = source.flip(1), torch.rand(2, 64, 3) - 0.5
+    with torch.no_grad():
+        before, after = old(source, target, queries), grown(source, target, queries)
+    assert torch.equal(before["logits"], after["logits"])  # the grown model computes what the old one did
+    assert any(p.abs().sum() > 0 for p in grown.decoder.layers[3].parameters())  # only the outputs are zero
+    with pytest.raises(ConfigError, match="decoder layers"):  # never fewer layers
+        warm_start_record(str(path), cfg.replace(decoder_layers=1))

@@ -237,6 +237,30 @@ def run_history(ckpt_path: Path, meta: dict) -> list[dict]:
 
 # Model config fields a warm start may change: none of the weights depends on them.
 WARM_START_FREE = ("n_points",)
+# ... and one it may raise: the decoder grows by layers that start as the identity (``load_grown``).
+WARM_START_GROWS = ("decoder_layers",)
+
+
+def load_grown(model: CanorModel, state_dict: dict[str, torch.Tensor]) -> int:
+    """Load a warm start's weights into a model with as many decoder layers or more. The new
+    layers, after the old ones, start as the identity: their attention and MLP output
+    projections are zero, so each pre-norm residual block adds nothing, and the grown model
+    computes what the warm start did (then training gives the layers their own work: net2net's
+    function-preserving growth). -> how many layers were added."""
+    prefix = "decoder.layers."
+    old = len({k[len(prefix):].split(".")[0] for k in state_dict if k.startswith(prefix)})
+    missing, unexpected = model.load_state_dict(state_dict, strict=False)
+    new = {f"{prefix}{i}." for i in range(old, len(model.decoder.layers))}
+    if unexpected or any(not any(k.startswith(p) for p in new) for k in missing):
+        raise ConfigError(f"the warm start's weights do not fit this model (missing {missing[:4]}, "
+                          f"unexpected {unexpected[:4]})")
+    with torch.no_grad():
+        for layer in model.decoder.layers[old:]:
+            outs = [layer.self_attn.out, layer.mlp[-1]] + ([layer.cross_attn.out] if layer.cross else [])
+            for linear in outs:
+                linear.weight.zero_()
+                linear.bias.zero_()
+    return len(model.decoder.layers) - old
 
 
 @torch.no_grad()
@@ -249,9 +273,12 @@ def warm_start_record(init_from: str, model_cfg: CanorConfig) -> dict[str, Any]:
     path = resolve_model(init_from)
     saved, meta = load_checkpoint(path)
     # How many surface samples the encoder reads changes no weight (a warm start may read more).
-    if saved.cfg.replace(**{k: getattr(model_cfg, k) for k in WARM_START_FREE}) != model_cfg:
+    # A warm start may also add decoder layers (``load_grown``), never take them away.
+    same = saved.cfg.replace(**{k: getattr(model_cfg, k) for k in WARM_START_FREE + WARM_START_GROWS}) == model_cfg
+    if not same or any(getattr(model_cfg, k) < getattr(saved.cfg, k) for k in WARM_START_GROWS):
         raise ConfigError(f"init_from={init_from}: its model config {saved.cfg.to_dict()} differs from this run's "
-                         f"{model_cfg.to_dict()}; set the same preset and model overrides")
+                         f"{model_cfg.to_dict()}; set the same preset and model overrides (a warm start may "
+                         "read more surface samples, model.n_points, and add decoder layers, model.decoder_layers)")
     history = run_history(path, meta)
     record = {"checkpoint": str(init_from), "weights_sha256": weights_digest(saved), "step": meta.get("step"),
               "category": meta.get("category"), "train_config": meta.get("train_config"),
@@ -413,9 +440,9 @@ def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[st
         step, history = extra["step"], extra["history"]
         say(f"[train] resumed from {ckpt_path} at step {step}")
     elif parent is not None:
-        model.load_state_dict(parent_weights)
+        grown = load_grown(model, parent_weights)
         say(f"[train] warm start from {cfg.init_from} ({parent['step']} steps, "
-            f"weights {parent['weights_sha256'][:12]})")
+            f"weights {parent['weights_sha256'][:12]})" + (f"; {grown} decoder layers added" if grown else ""))
     net = torch.nn.parallel.DistributedDataParallel(model) if env.enabled else model
     say(f"[train] {data.category}: {model.num_parameters():,} parameters, {cfg.steps} steps, batch {cfg.batch_size}"
         f" x {env.world} process(es), device {env.device}")
