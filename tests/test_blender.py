@@ -392,10 +392,8 @@ def test_a_remesh_bake_of_a_still_range_plays_and_a_later_bake_updates_it(scene,
     assert moved[0] == still[0] and moved[1] != still[1]
 
 
-def test_a_remesh_bake_meshes_every_frame_on_one_lattice(tmp_path):
-    """The lattice is fitted to the whole bake (the largest of the frames' fitted cubes), not to
-    each frame: one fitted to each frame alone re-cuts the parts that stay still whenever a moving
-    part changes the shape's extent, and they shimmer in playback."""
+def rigged_animal_sample(tmp_path):
+    """The bundled animals sample in a fresh scene of frames 1-3, saved, rigged with its model."""
     import trimesh
 
     from canor_core import bundled_models
@@ -408,7 +406,14 @@ def test_a_remesh_bake_meshes_every_frame_on_one_lattice(tmp_path):
     obj = api.new_mesh_object(sc.collection, "animal", sample.vertices, sample.faces)
     sc.frame_start, sc.frame_end = 1, 3
     bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
-    root = api.rig_object(obj, "animals")
+    return sc, api.rig_object(obj, "animals")
+
+
+def test_a_remesh_bake_meshes_every_frame_on_one_lattice(tmp_path):
+    """The lattice is fitted to the whole bake (the largest of the frames' fitted cubes), not to
+    each frame: one fitted to each frame alone re-cuts the parts that stay still whenever a moving
+    part changes the shape's extent, and they shimmer in playback."""
+    sc, root = rigged_animal_sample(tmp_path)
     blobs = api.blobs_of(root)
     far = max(blobs, key=lambda b: Vector(b.location).length)  # the part farthest out goes farther
     move_blob(root, blobs.index(far), tuple(0.5 * np.asarray(far.location)))
@@ -435,19 +440,7 @@ def test_a_frame_that_decodes_nothing_leaves_the_remesh_lattice_fitted(tmp_path)
     """A frame whose blobs were all moved out of the shape's reach decodes no surface: it is
     baked as an empty frame, the other frames keep the lattice fitted to them (not the whole
     cube), and the progress runs once from 0 to 1 over both passes."""
-    import trimesh
-
-    from canor_core import bundled_models
-
-    if "animals" not in bundled_models():
-        pytest.skip("needs the bundled animals model")
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    sample = trimesh.load(bundled_models()["animals"].with_suffix(".sample.ply"), process=False)
-    sc = bpy.context.scene
-    obj = api.new_mesh_object(sc.collection, "animal", sample.vertices, sample.faces)
-    sc.frame_start, sc.frame_end = 1, 3
-    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "shot.blend"))
-    root = api.rig_object(obj, "animals")
+    sc, root = rigged_animal_sample(tmp_path)
     for blob in api.blobs_of(root):  # frame 2: every blob far away; frames 1 and 3: at rest
         rest = Vector(blob.location)
         for frame, where in ((1, rest), (2, rest + Vector((1000.0, 0.0, 0.0))), (3, rest)):
