@@ -40,10 +40,11 @@ def rest_fit(rigger: Rigger, mesh, seed: int = 0) -> tuple[float, np.ndarray]:
     vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     points, inside = rest_fit_points(vertices, faces, seed=seed)
     rig = rigger.rig((vertices, faces), seed=seed)
-    wrong = (rigger.occupancy(rig, points) > 0.5) != inside
+    occupied = rigger.occupancy(rig, points) > 0.5
+    wrong = occupied != inside
     surface = surface_samples(mesh, 100_000, seed)[:, :3]
-    distance = cKDTree(surface).query(points[wrong])[0] / rig.normalization.extent
-    return rigger.rest_iou(rig, points, inside), distance
+    distance = cKDTree(surface).query(points[wrong])[0] / rig.normalization.extent if wrong.any() else np.zeros(0)
+    return float((occupied & inside).sum() / max((occupied | inside).sum(), 1)), distance
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         scores = [s for s, _ in fits]
         means[label] = float(np.mean(scores))
         far = np.concatenate([d for _, d in fits])
-        near[label] = [float(np.mean(far < r)) for r in NEAR]
+        near[label] = [float(np.mean(far < r)) if len(far) else 1.0 for r in NEAR]
         print(f"{label} ({split} split, {len(names)}): " + ", ".join(f"{n} {s:.3f}" for n, s in zip(names, scores,
                                                                                                    strict=True)))
     print("mean rest IoU: " + ", ".join(f"{k} {v:.3f}" for k, v in means.items()))

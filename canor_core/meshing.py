@@ -99,9 +99,11 @@ def fitted_bound(field: Field, res: int, bound: float, lipschitz: float | None =
     quarter of a ``res`` lattice's, the surface being a 2-D set)
 
     ``bound`` itself when the half-fine lattice is inside anywhere on its faces (the shape is cut
-    by the cube: only the whole cube caps it where it did), and below 16 cells. 0.0 when it is
-    outside everywhere (no shape to hold: a sequence's shared lattice, the largest of its frames',
-    is then not widened by a frame that decoded nothing).
+    by the cube: only the whole cube caps it where it did), and below 16 cells. 0.0 when the
+    half-fine lattice is outside everywhere (no shape to hold, as far as it sees: a sequence's
+    shared lattice, the largest of its frames', is then not widened by a frame that decoded
+    nothing; ``extract_mesh`` meshes the whole cube then, in case a part thinner than its cells
+    is there).
 
     A ``res`` lattice over that cube spends its cells on the shape, not on the empty room the
     decoder's cube keeps for poses: a decoded Stag at rest at 128³ fills a cube of half-side 0.56
@@ -271,7 +273,7 @@ def extract_mesh(field: Field, res: int = 128, bound: float = 1.0, method: str =
     fit_queries = 0
     if fit:
         fitted, fit_queries = fitted_bound(field, res, bound, lipschitz, chunk, dense=method == "dense")
-        bound = fitted or bound  # no surface: the whole cube, which meshes to nothing
+        bound = fitted or bound  # nothing found at half resolution: mesh the whole cube
     if method == "coarse_to_fine":
         lattice = coarse_to_fine_lattice(field, res, bound, chunk=chunk, lipschitz=lipschitz)
     else:

@@ -187,3 +187,12 @@ def test_a_fitted_lattice_falls_back_to_the_whole_cube():
     assert fitted_bound(lambda p: -torch.ones(p.shape[0]), 32, 0.75)[0] == 0.0
     empty, _ = extract_mesh(lambda p: -torch.ones(p.shape[0]), res=16, bound=1.0, fit=True)
     assert len(empty.vertices) == 0
+
+
+def test_a_fitted_mesh_finding_nothing_at_half_resolution_meshes_the_whole_cube(monkeypatch):
+    import canor_core.meshing as meshing
+
+    whole, _ = extract_mesh(sphere_logits(0.3, (0.0, 0.0, 0.0)), res=32, bound=0.75)
+    monkeypatch.setattr(meshing, "fitted_bound", lambda *a, **k: (0.0, 0))  # as if it saw no surface
+    mesh, _ = extract_mesh(sphere_logits(0.3, (0.0, 0.0, 0.0)), res=32, bound=0.75, fit=True)
+    assert np.array_equal(mesh.vertices, whole.vertices)

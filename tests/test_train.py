@@ -197,14 +197,16 @@ def test_mixed_procedural_identities_join_only_the_real_training_pairs(tmp_path,
 def test_train_command_runs_a_config_recorded_with_a_field_since_removed(tmp_path):
     from training.ship import train_command
 
-    recorded = {**build_config("test", overrides={"steps": 7}).to_dict(), "gone_knob": 0.0}
+    kept = {"steps": 7, "model": {"n_blobs": 5}}
+    recorded = build_config("test", overrides=kept).to_dict()
+    recorded = {**recorded, "gone_knob": 0.0, "model": {**recorded["model"], "gone_dial": 2}}
     recorded = json.loads(json.dumps(recorded))  # as a checkpoint records it
     command = train_command(recorded, "run 2: 7 steps")
     line, comment = command.split("  # ")
-    assert comment == "run 2: 7 steps; recorded, no longer a field: gone_knob=0.0"
+    assert comment == "run 2: 7 steps; recorded, no longer a field: gone_knob=0.0 model.gone_dial=2"
     # The line itself parses with this version and builds the config that was recorded.
     assert build_config("test", overrides=parse_overrides(shlex.split(line)[5:])) == build_config(
-        "test", overrides={"steps": 7})
+        "test", overrides=kept)
     plain = json.loads(json.dumps(build_config("test").to_dict()))
     assert train_command(plain) == "python -m training.train --preset test"
 
@@ -228,6 +230,11 @@ def test_a_warm_start_may_add_decoder_layers_that_start_as_the_identity(tmp_path
     with torch.no_grad():
         before, after = old(source, target, queries), grown(source, target, queries)
     assert torch.equal(before["logits"], after["logits"])  # the grown model computes what the old one did
-    assert any(p.abs().sum() > 0 for p in grown.decoder.layers[3].parameters())  # only the outputs are zero
-    with pytest.raises(ConfigError, match="decoder layers"):  # never fewer layers
+    for new in grown.decoder.layers[2:]:  # only the new layers' output projections are zero: they can learn
+        outs = [new.self_attn.out, new.mlp[-1]] + ([new.cross_attn.out] if new.cross else [])
+        assert all(not o.weight.any() and not o.bias.any() for o in outs)
+        assert new.mlp[0].weight.abs().sum() > 0 and new.self_attn.to_q.weight.abs().sum() > 0
+    old_layers = {k: v for k, v in old.state_dict().items() if k.startswith("decoder.layers.")}
+    assert all(torch.equal(grown.state_dict()[k], v) for k, v in old_layers.items())
+    with pytest.raises(ConfigError, match="fewer decoder layers"):  # never fewer layers
         warm_start_record(str(path), cfg.replace(decoder_layers=1))

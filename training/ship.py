@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from canor_core import Rigger
+from canor_core import CanorConfig, Rigger
 from canor_core.errors import CanorError
 from canor_core.inference import MODELS_DIR, Normalization
 
@@ -155,16 +155,24 @@ def training_chain(meta: dict, history: list[dict]) -> list[dict]:
 def train_command(train_config: dict, note: str = "") -> str:
     """The ``python -m training.train`` command that runs a config: its preset plus every
     field that differs from the preset's value, then ``note`` as a comment. A field this
-    version's ``TrainConfig`` no longer has (a run recorded by an older commit) cannot be
-    passed, so it goes in the comment too, and the command still runs."""
+    version's ``TrainConfig`` (or, in ``model``, ``CanorConfig``) no longer has (a run recorded
+    by an older commit) cannot be passed, so it goes in the comment too, and the command still
+    runs."""
+    from dataclasses import fields
+
     preset = train_config.get("preset", "tiny")
     defaults = json.loads(json.dumps(build_config(preset).to_dict()))  # as a checkpoint records it (lists)
 
     def arg(k: str, v) -> str:
         return f"{k}={v if isinstance(v, str) else json.dumps(v, separators=(',', ':'))}"
 
-    args = [arg(k, v) for k, v in train_config.items() if k != "preset" and k in defaults and defaults[k] != v]
-    gone = [arg(k, v) for k, v in train_config.items() if k != "preset" and k not in defaults]
+    config = dict(train_config)
+    gone = [arg(k, config.pop(k)) for k in list(config) if k != "preset" and k not in defaults]
+    if isinstance(config.get("model"), dict):
+        known = {f.name for f in fields(CanorConfig)}
+        gone += [arg(f"model.{k}", v) for k, v in config["model"].items() if k not in known]
+        config["model"] = {k: v for k, v in config["model"].items() if k in known}
+    args = [arg(k, v) for k, v in config.items() if k != "preset" and defaults[k] != v]
     comment = "; ".join(filter(None, [note, f"recorded, no longer a field: {' '.join(gone)}" if gone else ""]))
     return "python -m training.train " + shlex.join(["--preset", preset, *args]) + (f"  # {comment}" if comment else "")
 
@@ -310,7 +318,7 @@ def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict
         notes = [f"run {i}: {r['train_config']['steps']} steps"
                  + (f", weights {r['weights_sha256'][:12]}" if r.get("weights_sha256") else "")
                  for i, r in enumerate(chain[:-1], 1)]
-        earlier = "\n".join(train_command(r["train_config"], note) for r, note in zip(chain, notes, strict=False))
+        earlier = "\n".join(train_command(r["train_config"], note) for r, note in zip(chain[:-1], notes, strict=True))
         warm = f"""
 It continues earlier runs (warm start, `init_from`; {steps} steps in all). They were made by:
 

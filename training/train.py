@@ -275,7 +275,10 @@ def warm_start_record(init_from: str, model_cfg: CanorConfig) -> dict[str, Any]:
     # How many surface samples the encoder reads changes no weight (a warm start may read more).
     # A warm start may also add decoder layers (``load_grown``), never take them away.
     same = saved.cfg.replace(**{k: getattr(model_cfg, k) for k in WARM_START_FREE + WARM_START_GROWS}) == model_cfg
-    if not same or any(getattr(model_cfg, k) < getattr(saved.cfg, k) for k in WARM_START_GROWS):
+    if model_cfg.decoder_layers < saved.cfg.decoder_layers:
+        raise ConfigError(f"init_from={init_from}: model.decoder_layers={model_cfg.decoder_layers} is fewer decoder "
+                          f"layers than the warm start's ({saved.cfg.decoder_layers}); a warm start may only add them")
+    if not same:
         raise ConfigError(f"init_from={init_from}: its model config {saved.cfg.to_dict()} differs from this run's "
                          f"{model_cfg.to_dict()}; set the same preset and model overrides (a warm start may "
                          "read more surface samples, model.n_points, and add decoder layers, model.decoder_layers)")
