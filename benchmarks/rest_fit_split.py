@@ -30,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from canor_core import Rigger  # noqa: E402
 from canor_core.inference import rest_fit_points, surface_samples  # noqa: E402
 from training.evaluate import run_test_sequences  # noqa: E402
+from training.metrics import volumetric_iou  # noqa: E402
 
 NEAR = (0.005, 0.01, 0.02)  # normalized units
 
@@ -44,7 +45,7 @@ def rest_fit(rigger: Rigger, mesh, seed: int = 0) -> tuple[float, np.ndarray]:
     wrong = occupied != inside
     surface = surface_samples(mesh, 100_000, seed)[:, :3]
     distance = cKDTree(surface).query(points[wrong])[0] / rig.normalization.extent if wrong.any() else np.zeros(0)
-    return float((occupied & inside).sum() / max((occupied | inside).sum(), 1)), distance
+    return volumetric_iou(occupied, inside), distance
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -85,6 +85,10 @@ class DecoderLayer(nn.Module):
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = MLP(dim, mlp_ratio * dim)
 
+    def residual_outputs(self) -> list[nn.Linear]:
+        """The last projection of each residual branch: with these zero the layer is the identity."""
+        return [self.self_attn.out, self.mlp[-1]] + ([self.cross_attn.out] if self.cross else [])
+
     def forward(self, tokens: torch.Tensor, context: torch.Tensor | None) -> torch.Tensor:
         """Shapes: tokens (B, G, C), context (B, N, C) -> (B, G, C)"""
         tokens = tokens + self.self_attn(self.norm_self(tokens))

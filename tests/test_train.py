@@ -231,8 +231,7 @@ def test_a_warm_start_may_add_decoder_layers_that_start_as_the_identity(tmp_path
         before, after = old(source, target, queries), grown(source, target, queries)
     assert torch.equal(before["logits"], after["logits"])  # the grown model computes what the old one did
     for new in grown.decoder.layers[2:]:  # only the new layers' output projections are zero: they can learn
-        outs = [new.self_attn.out, new.mlp[-1]] + ([new.cross_attn.out] if new.cross else [])
-        assert all(not o.weight.any() and not o.bias.any() for o in outs)
+        assert all(not o.weight.any() and not o.bias.any() for o in new.residual_outputs())
         assert new.mlp[0].weight.abs().sum() > 0 and new.self_attn.to_q.weight.abs().sum() > 0
     old_layers = {k: v for k, v in old.state_dict().items() if k.startswith("decoder.layers.")}
     assert all(torch.equal(grown.state_dict()[k], v) for k, v in old_layers.items())

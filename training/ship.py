@@ -20,6 +20,7 @@ measures blob sanity, and writes into ``--models-dir`` (default: ``canor_core/mo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -158,8 +159,6 @@ def train_command(train_config: dict, note: str = "") -> str:
     version's ``TrainConfig`` (or, in ``model``, ``CanorConfig``) no longer has (a run recorded
     by an older commit) cannot be passed, so it goes in the comment too, and the command still
     runs."""
-    from dataclasses import fields
-
     preset = train_config.get("preset", "tiny")
     defaults = json.loads(json.dumps(build_config(preset).to_dict()))  # as a checkpoint records it (lists)
 
@@ -169,7 +168,7 @@ def train_command(train_config: dict, note: str = "") -> str:
     config = dict(train_config)
     gone = [arg(k, config.pop(k)) for k in list(config) if k != "preset" and k not in defaults]
     if isinstance(config.get("model"), dict):
-        known = {f.name for f in fields(CanorConfig)}
+        known = {f.name for f in dataclasses.fields(CanorConfig)}
         gone += [arg(f"model.{k}", v) for k, v in config["model"].items() if k not in known]
         config["model"] = {k: v for k, v in config["model"].items() if k in known}
     args = [arg(k, v) for k, v in config.items() if k != "preset" and defaults[k] != v]

@@ -256,8 +256,7 @@ def load_grown(model: CanorModel, state_dict: dict[str, torch.Tensor]) -> int:
                           f"unexpected {unexpected[:4]})")
     with torch.no_grad():
         for layer in model.decoder.layers[old:]:
-            outs = [layer.self_attn.out, layer.mlp[-1]] + ([layer.cross_attn.out] if layer.cross else [])
-            for linear in outs:
+            for linear in layer.residual_outputs():
                 linear.weight.zero_()
                 linear.bias.zero_()
     return len(model.decoder.layers) - old
