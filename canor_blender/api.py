@@ -18,7 +18,7 @@ import json
 import math
 import os
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from pathlib import Path
 from typing import NamedTuple
 
@@ -578,10 +578,12 @@ def _at_frame(scene: bpy.types.Scene, frame: int) -> Iterator[None]:
 
 
 def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int, frame_end: int,
-               mode: str = "KEEP", resolution: int = 128) -> Iterator[BakeStep]:
+               mode: str = "KEEP", resolution: int = 128) -> Generator[BakeStep, None, list[str]]:
     """The bake as a generator: yields a ``BakeStep`` after each frame, then writes the cache
-    atomically and wires it up. Closing it early writes nothing (cancel); an error (one line
-    naming the frame) leaves the previous cache as it was.
+    atomically and wires it up, and returns its warnings (``StopIteration.value``: lines for the
+    user, e.g. the frames of a neural remesh that decoded no surface and are baked empty).
+    Closing it early writes nothing (cancel); an error (one line naming the frame) leaves the
+    previous cache as it was.
 
     A neural remesh meshes every frame on one lattice (``Rigger.mesh_bound``: the largest of the
     frames' fitted cubes, ``MESH_FIT``), found in a first pass over the frames: a lattice fitted
@@ -628,18 +630,32 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
     if mode == "KEEP":
         cache.write_pc2(path, np.stack(results).astype(np.float32), start=frame_start)
         _attach_mesh_cache(source, path, frame_start)
-    else:
-        if all(len(m.faces) == 0 for m in results):
-            raise RigError(f"the model decoded no surface in frames {frame_start}-{frame_end}; nothing to bake")
-        _write_alembic(scene, path, frames, results)
-        _attach_remesh(root, path)
+        return []
+    empty = [f for f, m in zip(frames, results, strict=True) if len(m.faces) == 0]
+    if len(empty) == len(results):
+        raise RigError(f"the model decoded no surface in frames {frame_start}-{frame_end}; nothing to bake")
+    _write_alembic(scene, path, frames, results)
+    _attach_remesh(root, path)
+    if not empty:
+        return []
+    return [f"the model decoded no surface in {_frame_list(empty)}, baked empty "
+            "(were the blobs moved away from the shape?)"]
+
+
+def _frame_list(frames: list[int], shown: int = 8) -> str:
+    """[2, 5, 6] -> "frames 2, 5, 6"; long lists end with "and N more"."""
+    head = ", ".join(str(f) for f in frames[:shown])
+    more = f" and {len(frames) - shown} more" if len(frames) > shown else ""
+    return f"frame{'s' if len(frames) > 1 else ''} {head}{more}"
 
 
 def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None = None,
          frame_end: int | None = None, mode: str = "KEEP", resolution: int = 128,
-         progress: Callable[[BakeStep], None] | None = None) -> Path:
+         progress: Callable[[BakeStep], None] | None = None,
+         warn: Callable[[str], None] | None = None) -> Path:
     """Bake synchronously (headless and scripts); prints progress, each phase with its ETA
-    (or calls ``progress`` with each ``BakeStep``). -> the cache file."""
+    (or calls ``progress`` with each ``BakeStep``), and the bake's warnings (or calls ``warn``
+    with each). -> the cache file."""
     from canor_core.inference import MESH_FIT
 
     frame_start = scene.frame_start if frame_start is None else frame_start
@@ -650,14 +666,20 @@ def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None
         return cache.Progress(f"baking '{root.name}' ({mode.lower()})" + ("" if phase == FRAMES else f", {phase}"), n)
 
     shown = printer(FITTING if mode == "REMESH" and MESH_FIT else FRAMES)
-    for step in bake_steps(scene, root, frame_start, frame_end, mode, resolution):
+    steps = bake_steps(scene, root, frame_start, frame_end, mode, resolution)
+    while True:
+        try:
+            step = next(steps)
+        except StopIteration as done:
+            for line in done.value:
+                (warn or (lambda text: print(f"[canor] '{root.name}': {text}")))(line)
+            return cache_file(root, mode)
         if progress is not None:
             progress(step)
             continue
         shown(step.done)
         if step.phase == FITTING and step.done == step.total:
             shown = printer(FRAMES)
-    return cache_file(root, mode)
 
 
 def cache_deform_mode(obj: bpy.types.Object) -> str:

@@ -143,11 +143,18 @@ class CANOR_OT_bake(bpy.types.Operator):
     def execute(self, context):
         try:
             root, start, end, mode, res = self._settings(context)
-            path = api.bake(context.scene, root, start, end, mode, res)
+            warnings = []
+            path = api.bake(context.scene, root, start, end, mode, res, warn=warnings.append)
         except Exception as exc:  # noqa: BLE001 - the cache is written only when all frames succeeded
             return _fail(self, exc)
-        self.report({"INFO"}, f"CANOR: baked frames {start}-{end} to {path}")
+        self._report_baked(f"CANOR: baked frames {start}-{end} to {path}", warnings)
         return {"FINISHED"}
+
+    def _report_baked(self, done: str, warnings: list[str]) -> None:
+        if warnings:
+            self.report({"WARNING"}, f"{done}, but {'; '.join(warnings)}")
+        else:
+            self.report({"INFO"}, done)
 
     def invoke(self, context, event):
         if bpy.app.background:
@@ -183,9 +190,9 @@ class CANOR_OT_bake(bpy.types.Operator):
             return {"RUNNING_MODAL"}
         try:
             step = next(self._steps)
-        except StopIteration:
+        except StopIteration as baked:
             self._finish(context)
-            self.report({"INFO"}, f"CANOR: baked frames {self._range[0]}-{self._range[1]}")
+            self._report_baked(f"CANOR: baked frames {self._range[0]}-{self._range[1]}", baked.value)
             return {"FINISHED"}
         except Exception as exc:  # noqa: BLE001
             self._finish(context)

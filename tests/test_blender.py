@@ -436,10 +436,11 @@ def test_a_remesh_bake_meshes_every_frame_on_one_lattice(tmp_path):
         assert len(baked.vertices) == len(expected.vertices) and len(baked.polygons) == len(expected.faces)
 
 
-def test_a_frame_that_decodes_nothing_leaves_the_remesh_lattice_fitted(tmp_path):
+def test_a_frame_that_decodes_nothing_leaves_the_remesh_lattice_fitted(tmp_path, capfd):
     """A frame whose blobs were all moved out of the shape's reach decodes no surface: it is
     baked as an empty frame, the other frames keep the lattice fitted to them (not the whole
-    cube), and the progress runs once from 0 to 1 over both passes."""
+    cube), the progress runs once from 0 to 1 over both passes, and the bake warns, naming the
+    empty frame."""
     sc, root = rigged_animal_sample(tmp_path)
     for blob in api.blobs_of(root):  # frame 2: every blob far away; frames 1 and 3: at rest
         rest = Vector(blob.location)
@@ -452,7 +453,11 @@ def test_a_frame_that_decodes_nothing_leaves_the_remesh_lattice_fitted(tmp_path)
     fitted = rigger.mesh_bound(rig, rest_pose, 64)
     assert 0.0 < fitted < rigger.cfg.half_extent
     expected = rigger.repose(rig, rest_pose, resolution=64, bound=fitted, fit=False)
-    steps = list(api.bake_steps(sc, root, 1, 3, "REMESH", 64))
+    generator, steps = api.bake_steps(sc, root, 1, 3, "REMESH", 64), []
+    with pytest.raises(StopIteration) as done:
+        while True:
+            steps.append(next(generator))
+    assert len(done.value.value) == 1 and "decoded no surface in frame 2," in done.value.value[0]
     shares = [s.share for s in steps]
     assert shares == sorted(shares) and shares[-1] == 1.0 and len(set(shares)) == len(shares)
     remesh = next(c for c in root.children if c.canor.role == "REMESH")
@@ -461,6 +466,13 @@ def test_a_frame_that_decodes_nothing_leaves_the_remesh_lattice_fitted(tmp_path)
         sc.frame_set(f)
         counts[f] = len(remesh.evaluated_get(bpy.context.evaluated_depsgraph_get()).data.vertices)
     assert counts[2] == 0 and counts[1] == counts[3] == len(expected.vertices)
+    warned = []
+    api.bake(sc, root, 1, 3, "REMESH", 32, progress=lambda step: None, warn=warned.append)
+    assert warned == done.value.value
+    sc.canor.resolution = 32
+    capfd.readouterr()
+    assert bpy.ops.canor.bake(frame_start=1, frame_end=2, mode="REMESH") == {"FINISHED"}
+    assert "decoded no surface in frame 2," in capfd.readouterr().out
 
 
 def test_a_cancelled_bake_writes_nothing(scene, checkpoint, tmp_path):
