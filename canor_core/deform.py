@@ -206,7 +206,8 @@ class SurfaceTracker:
     def __init__(self, rest_vertices: np.ndarray, faces: np.ndarray | None, rest: Blobs, c: float = 1.0,
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
                  spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
-                 rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None):
+                 rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None,
+                 gate: Callable[[Callable[[torch.Tensor], torch.Tensor], torch.Tensor], torch.Tensor] | None = None):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
         # Vertices at one position (split normals, UV seams, loose pieces that touch: what glTF
@@ -231,6 +232,7 @@ class SurfaceTracker:
         if blend_tolerance is not None and not blend_tolerance > 0:
             raise ValueError(f"blend_tolerance must be positive or None (no gate); got {blend_tolerance!r}")
         self.blend_tolerance = blend_tolerance
+        self.gate = gate  # (field, skinned points (S, 3)) -> trust of each point's pull (S,) in [0, 1]
         W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) welded points the decoder is asked at; None: all
@@ -343,6 +345,8 @@ class SurfaceTracker:
                     # nothing where it missed by ``rest_tolerance`` (the pull's reach, 2 steps).
                     err = self.rest_pull.norm(dim=-1, keepdim=True)  # (S, 1)
                     pull = pull * (1.0 - err / self.rest_tolerance).clamp(min=0.0)
+            if self.gate is not None:
+                pull = pull * self.gate(field, start)[:, None].to(pull)
             if self.blend_tolerance is not None:
                 spread = blend_spread(self.points[self._sub], w, self.rest, posed, start)  # (S,)
                 pull = pull * (spread / self.blend_tolerance).clamp(max=1.0)[:, None]

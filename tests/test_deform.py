@@ -52,6 +52,28 @@ def test_tracking_pulls_skinned_vertices_onto_the_level_set():
     assert np.linalg.norm(short(one_blob(), field), axis=1).max() < 0.25 + 0.02 + 1e-5
 
 
+def test_a_gate_scales_each_queried_pull_by_its_trust():
+    """``gate`` (a learned trust, ``benchmarks/learned_gate.py``) scales each point's pull: zero
+    trust on one side of a sphere keeps it skinned there, full trust elsewhere tracks as before."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.25)
+
+    def field(p):  # a sphere of radius 0.3 as logits, positive inside
+        return 20.0 * (0.3 - p.norm(dim=-1))
+
+    def trust_upper(field_seen, start):
+        assert field_seen is field and start.shape == (len(sphere.vertices), 3)
+        return (start[:, 2] > 0).float()
+
+    options = dict(iterations=4, max_step=0.02, smoothing=0)
+    free = np.linalg.norm(SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), **options)(one_blob(), field),
+                          axis=1)
+    gated = np.linalg.norm(SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), gate=trust_upper,
+                                          **options)(one_blob(), field), axis=1)
+    upper, lower = sphere.vertices[:, 2] > 0, sphere.vertices[:, 2] <= 0
+    assert np.allclose(gated[lower], 0.25, atol=1e-6) and np.allclose(gated[upper], free[upper], atol=1e-6)
+    assert abs(free.mean() - 0.3) < 0.005
+
+
 def test_tracking_trusts_the_decoder_only_where_it_reproduced_the_rest_surface():
     """The decoder's rest error is its confidence: on the half of a sphere where the decoded
     rest surface missed the mesh by the pull's reach, a pose's pull is not applied (the mesh
