@@ -89,7 +89,7 @@ def fit_trust(x: np.ndarray, change: np.ndarray, l2: float, steps: int = 300):
         value.backward()
         return value
     opt.step(loss)
-    w_, b_ = w.detach().float(), float(b)
+    w_, b_ = w.detach().float(), float(b.detach())
     mean_t, std_t = torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
     return lambda feats: torch.sigmoid(((feats - mean_t) / std_t) @ w_ + b_)
 
