@@ -112,6 +112,16 @@ class Normalization:
             raise InputError("the shape is degenerate: all its points coincide (zero-size bounding box)")
         return cls(tuple(float(c) for c in (lo + hi) / 2), extent)
 
+    @classmethod
+    def of_shape(cls, vertices: np.ndarray, faces: np.ndarray | None = None) -> Normalization:
+        """Of a mesh: the box of the vertices its faces use, so that a stray vertex (one no face
+        uses, as modelling leaves them) does not shrink the shape in the normalized cube; of a
+        point cloud (no faces), of all its points. Faces must index the vertices."""
+        vertices = np.asarray(vertices, np.float64)
+        if faces is not None and np.size(faces):
+            vertices = vertices[np.unique(np.asarray(faces, np.int64))]
+        return cls.of_points(vertices)
+
     def to_normalized(self, points: np.ndarray) -> np.ndarray:
         return (np.asarray(points, np.float64) - np.asarray(self.center)) / self.extent
 
@@ -387,12 +397,13 @@ def mesh_inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, n_s
 
 def rest_fit_points(vertices: np.ndarray, faces: np.ndarray, n: int = 8192, pad: float = 0.1,
                     seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Points uniform in a mesh's bounding box padded by ``pad`` × its longest side, and
+    """Points uniform in the bounding box of a mesh's faces padded by ``pad`` × its longest side, and
     whether each is inside (``mesh_inside``): the truth ``Rigger.rest_iou`` scores against.
     Shapes: -> points (n, 3), inside (n,) bool"""
     verts = _finite_array(vertices, "mesh vertices", (-1, 3))
-    norm = Normalization.of_points(verts)
-    lo, hi = verts.min(0) - pad * norm.extent, verts.max(0) + pad * norm.extent
+    used = verts[np.unique(np.asarray(faces, np.int64))] if np.size(faces) else verts  # stray vertices aside
+    norm = Normalization.of_points(used)
+    lo, hi = used.min(0) - pad * norm.extent, used.max(0) + pad * norm.extent
     points = np.random.default_rng(seed).uniform(lo, hi, (n, 3))
     return points, mesh_inside(verts, faces, points, seed=seed)
 
@@ -475,7 +486,7 @@ class Rigger:
     def rig(self, shape: ShapeInput, seed: int = 0) -> Rig:
         """Encode a mesh or point cloud (object space) into a rig. Same input + seed: same rig."""
         samples = self._samples(shape, seed)  # validates the input
-        norm = Normalization.of_points(np.asarray(_as_vertices_faces(shape)[0], np.float64))
+        norm = Normalization.of_shape(*_as_vertices_faces(shape))
         blobs, points, features = self._encode(shape, norm, seed, samples)
         kept = min(self.draws, self.field_draws)  # the draws the field reads are stored
         rig = Rig(blobs.detach().to("cpu"), points[0], norm, self.model_id, seed, tuple(points[1:kept]))

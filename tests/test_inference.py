@@ -88,6 +88,24 @@ def test_same_input_and_seed_give_the_same_rig_and_mesh(rigger, toy_mesh):
     assert not np.array_equal(rigger.rig(toy_mesh, seed=4).points, a.points)
 
 
+def test_a_stray_vertex_no_face_uses_changes_neither_the_rig_nor_its_fit_score(rigger, toy_mesh):
+    """Modelling leaves vertices that no face uses; one far away must not shrink the shape in
+    the normalized cube (before, one stray 10 units off took a character's fit from 0.70 to 0.15)."""
+    import trimesh
+
+    from canor_core.inference import rest_fit_points
+
+    far = np.array([[0.0, 0.0, 10.0]])
+    strayed = trimesh.Trimesh(np.vstack([toy_mesh.vertices, far]), toy_mesh.faces, process=False)
+    a, b = rigger.rig(toy_mesh, seed=0), rigger.rig(strayed, seed=0)
+    assert a.normalization == b.normalization and torch.equal(a.blobs.x, b.blobs.x)
+    got, want = rest_fit_points(strayed.vertices, strayed.faces), rest_fit_points(toy_mesh.vertices, toy_mesh.faces)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    # The stray vertex is still re-posed (carried by the blobs), and the mesh with it.
+    moved = rigger.tracker(b, strayed.vertices, strayed.faces, iterations=0)(None)
+    assert moved.shape == strayed.vertices.shape and np.allclose(moved, strayed.vertices, atol=1e-5)
+
+
 def test_averaged_draws_steady_the_blobs_across_seeds(rigger, toy_mesh):
     """A rig's blobs are the mean of ``draws`` draws of surface samples: with one draw they are
     the encoding of the rig's own samples, and the mean of four moves less from seed to seed."""
