@@ -52,6 +52,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 BLENDER_IMPORTERS = {".glb": "gltf", ".gltf": "gltf", ".fbx": "fbx"}  # read by Blender (Draco, skins)
+# Blender's Z-up object space -> glTF's Y-up: (x, y, z) -> (x, z, -y), the inverse of what
+# Blender's glTF importer does.
+Y_UP_FROM_Z_UP = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, -1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 
 
 def _pick_mesh(path: Path, name: str | None) -> bpy.types.Object:
@@ -125,8 +128,9 @@ def frame_mesh_paths(name: str, frames: list[int], folder: Path, fmt: str) -> li
 def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str,
                        made: list[Path] | None = None) -> list[Path]:
     """The object's evaluated mesh (modifiers and caches applied) at each frame, one file each
-    (``frame_mesh_paths``). ``made``: each file is added to it before it is written (so a job
-    that fails on a frame knows what it had started). -> the files written"""
+    (``frame_mesh_paths``), in object space (a .glb turned Y-up, as glTF is). ``made``: each
+    file is added to it before it is written (so a job that fails on a frame knows what it had
+    started). -> the files written"""
     import trimesh
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -140,7 +144,17 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
             ev.to_mesh_clear()
         if made is not None:
             made.append(path)
-        trimesh.Trimesh(verts, tris, process=False).export(str(path))
+        mesh = trimesh.Trimesh(verts, tris, process=False)
+        if fmt == "glb":
+            # glTF is Y-up (its spec) and Blender's importer turns it Z-up: written as Blender's
+            # object space it would lie on its back in every viewer. (OBJ and PLY frames keep the
+            # object space as written, which is how this command reads those formats.)
+            mesh.apply_transform(Y_UP_FROM_Z_UP)
+            glb = trimesh.Scene()
+            glb.add_geometry(mesh, geom_name=obj.name, node_name=obj.name)  # named as the object
+            glb.export(str(path))
+        else:
+            mesh.export(str(path))
         written.append(path)
     return written
 

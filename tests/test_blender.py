@@ -569,6 +569,26 @@ def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene):
     assert frames.shape[:2] == (2, len(toy_rest().vertices)) and not np.allclose(frames[0], frames[1])
 
 
+def test_cli_glb_frames_come_back_upright_through_blenders_importer(checkpoint, tmp_path, scene):
+    """glTF is Y-up: a .glb frame imported with Blender's own importer lies where the baked
+    frame is (it lay on its back when written in Blender's Z-up object space), named as the object."""
+    from scipy.spatial import cKDTree
+
+    sc, obj = scene
+    _, poses = exported_poses(sc, obj, checkpoint, tmp_path / "poses.json")
+    toy_rest().export(tmp_path / "toy.ply")
+    out = tmp_path / "out"
+    assert canor_blender.cli.main(["--mesh", str(tmp_path / "toy.ply"), "--model", checkpoint, "--poses", str(poses),
+                                   "--out", str(out), "--meshes", "glb"]) == 0
+    baked = cache.read_pc2(next(out.glob("*.pc2")))[0][1]  # frame 2
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(out / "frames" / "toy_0002.glb"))
+    (imported,) = [o for o in bpy.context.scene.objects if o.type == "MESH"]
+    co = np.array([(imported.matrix_world @ v.co)[:] for v in imported.data.vertices])
+    assert imported.name == "toy" and len(co) >= len(np.unique(baked.round(6), axis=0))
+    assert cKDTree(baked).query(co)[0].max() < 1e-5 and cKDTree(co).query(baked)[0].max() < 1e-5
+
+
 @pytest.mark.parametrize("change, message", [
     ({"--poses": "missing.json"}, "poses file not found"),
     ({"--mesh": "missing.obj"}, "mesh file not found"),
