@@ -105,6 +105,18 @@ def _load_mesh_object(path: Path, name: str | None) -> bpy.types.Object:
     return api.new_mesh_object(bpy.context.scene.collection, path.stem, mesh.vertices, mesh.faces)
 
 
+def _drop_rig(obj: bpy.types.Object) -> None:
+    """Free a mesh of the CANOR rig it already has (a .blend this command or the add-on wrote,
+    re-posed with new poses), in the command's copy: the input file is left as it was, and the
+    mesh is rigged afresh with the command's model and seed, which the poses must come from."""
+    root = api.rig_of(obj)
+    if root is None:
+        return
+    name = root.name
+    api.remove_rig(root)
+    print(f"[canor] {obj.name}: removed its rig '{name}' in this copy (the input is unchanged); rigging afresh")
+
+
 def _drop_armature(obj: bpy.types.Object) -> None:
     """Free an imported skinned mesh of its armature (the CLI works on its own copy of the input):
     CANOR re-poses the mesh's rest shape, and the armature's clip would deform the bake again."""
@@ -182,11 +194,14 @@ def repose(argv: list[str]) -> Path:
     mesh_path, out = Path(args.mesh), Path(args.out)
     api.read_poses(args.poses)  # a bad file fails before the mesh is read
     blend = out / f"{mesh_path.stem}_canor.blend"
+    if out.exists() and not out.is_dir():
+        raise api.RigError(f"--out {out} is a file; give a folder (it is created if missing)")
     if blend.exists() and not args.overwrite:
         raise api.RigError(f"{blend} exists; pass --overwrite to replace it")
     replaced = _caches_of(blend) if blend.is_file() else []
     obj = _load_mesh_object(mesh_path, args.object)
     _drop_armature(obj)
+    _drop_rig(obj)
     scene = bpy.context.scene
     root = api.rig_object(obj, args.model, seed=args.seed)
     warning = models.poor_fit_warning(root.get("canor_fit", 1.0))

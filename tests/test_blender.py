@@ -567,6 +567,14 @@ def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene):
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["toy_0001.obj", "toy_0002.obj"]
     frames = cache.read_pc2(next(out.glob("*.pc2")))[0]
     assert frames.shape[:2] == (2, len(toy_rest().vertices)) and not np.allclose(frames[0], frames[1])
+    # Its own output, already rigged, re-posed again: the rig is replaced in the command's copy
+    # (it was refused: "already has a CANOR rig"), the input .blend is left as it was.
+    before = (out / "toy_canor.blend").read_bytes()
+    again = ["--mesh", str(out / "toy_canor.blend"), "--model", checkpoint, "--poses", str(poses),
+             "--out", str(tmp_path / "again")]
+    assert canor_blender.cli.main(again) == 0
+    assert (tmp_path / "again" / "toy_canor_canor.blend").exists() and (out / "toy_canor.blend").read_bytes() == before
+    assert np.allclose(cache.read_pc2(next((tmp_path / "again").glob("*.pc2")))[0], frames, atol=1e-5)
 
 
 def test_cli_glb_frames_come_back_upright_through_blenders_importer(checkpoint, tmp_path, scene):
@@ -595,6 +603,7 @@ def test_cli_glb_frames_come_back_upright_through_blenders_importer(checkpoint, 
     ({"--model": "unicorn"}, "no bundled model named"),
     ({"--mode": "sideways"}, "invalid choice"),
     ({}, "the pose has 8 blobs"),
+    ({"--out": "poses.json"}, "is a file; give a folder"),
 ])
 def test_cli_command_fails_with_one_line_on_bad_input(checkpoint, tmp_path, capsys, change, message):
     (tmp_path / "poses.json").write_text(json.dumps({"format": "canor-poses", "version": 1, "frames": [
@@ -602,7 +611,7 @@ def test_cli_command_fails_with_one_line_on_bad_input(checkpoint, tmp_path, caps
     toy_rest().export(tmp_path / "toy.ply")
     opts = {"--mesh": str(tmp_path / "toy.ply"), "--model": checkpoint, "--poses": str(tmp_path / "poses.json"),
             "--out": str(tmp_path / "out")}
-    opts.update({k: (str(tmp_path / v) if k in ("--poses", "--mesh") else v) for k, v in change.items()})
+    opts.update({k: (str(tmp_path / v) if k in ("--poses", "--mesh", "--out") else v) for k, v in change.items()})
     assert canor_blender.cli.main([x for kv in opts.items() for x in kv]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("canor_repose: error:") and message in err[0]
