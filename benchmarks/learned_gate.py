@@ -43,7 +43,10 @@ def query_features(rigger: Rigger, field, points: torch.Tensor) -> torch.Tensor:
             field(points)
     finally:
         hook.remove()
-    return torch.cat(captured).float()
+    features = torch.cat(captured).float()
+    if len(features) != len(points):  # a field of several draws reads the head once a draw
+        raise ValueError(f"expected a field of one draw: {len(features)} features for {len(points)} points")
+    return features
 
 
 def clip_rows(rigger: Rigger, seq, max_targets: int) -> tuple[np.ndarray, np.ndarray]:
@@ -78,7 +81,7 @@ def fit_trust(x: np.ndarray, change: np.ndarray, l2: float, steps: int = 300):
     """w, b minimizing mean(sigmoid(x w + b) * change) + l2 |w|^2 (x standardized inside)."""
     mean, std = x.mean(0), x.std(0) + 1e-6
     X = torch.as_tensor((x - mean) / std, dtype=torch.float64)
-    y = torch.as_tensor(change / np.abs(change).mean(), dtype=torch.float64)
+    y = torch.as_tensor(change / max(float(np.abs(change).mean()), 1e-12), dtype=torch.float64)
     w = torch.zeros(X.shape[1], dtype=torch.float64, requires_grad=True)
     b = torch.tensor(2.0, dtype=torch.float64, requires_grad=True)  # start near trusting everything
     opt = torch.optim.LBFGS([w, b], max_iter=steps, line_search_fn="strong_wolfe")

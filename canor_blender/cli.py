@@ -6,7 +6,8 @@ vertices as written, which is also the object space Blender's own OBJ, PLY and S
 the mesh; they put their axis conversion into the object's transform) or a .blend, a model,
 and a poses file (the JSON the add-on's "Export poses" writes); rigs the mesh, keyframes the
 blob empties from the poses, bakes, and writes a .blend with the animation and its cache, and
-optionally one mesh file per frame. Exit code 0 on success; 1 with a one-line reason on bad
+optionally one mesh file per frame. An input already rigged (e.g. this command's own output) has
+its rig replaced in the command's copy. Exit code 0 on success; 1 with a one-line reason on bad
 input, and then nothing is written: no .blend, cache or frame file is left behind, and one
 that was there (``--overwrite``) is put back.
 
@@ -112,6 +113,10 @@ def _drop_rig(obj: bpy.types.Object) -> None:
     root = api.rig_of(obj)
     if root is None:
         return
+    source = root.canor.source
+    if source != obj:  # a rig's remesh or preview mesh, named with --object
+        raise api.RigError(f"'{obj.name}' is made by the rig '{root.name}'"
+                           + (f"; name its mesh with --object '{source.name}'" if source is not None else ""))
     name = root.name
     api.remove_rig(root)
     print(f"[canor] {obj.name}: removed its rig '{name}' in this copy (the input is unchanged); rigging afresh")
@@ -165,6 +170,8 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
             glb = trimesh.Scene()
             glb.add_geometry(mesh, geom_name=obj.name, node_name=obj.name)  # named as the object
             glb.export(str(path))
+        elif fmt == "obj" and not len(tris):  # a remesh frame that decoded nothing: an OBJ readers accept
+            path.write_text(f"# {obj.name}, frame {f}: no surface\n")
         else:
             mesh.export(str(path))
         written.append(path)
@@ -200,8 +207,8 @@ def repose(argv: list[str]) -> Path:
         raise api.RigError(f"{blend} exists; pass --overwrite to replace it")
     replaced = _caches_of(blend) if blend.is_file() else []
     obj = _load_mesh_object(mesh_path, args.object)
+    _drop_rig(obj)  # first: a rig converted to an armature takes its armature along
     _drop_armature(obj)
-    _drop_rig(obj)
     scene = bpy.context.scene
     root = api.rig_object(obj, args.model, seed=args.seed)
     warning = models.poor_fit_warning(root.get("canor_fit", 1.0))

@@ -194,6 +194,9 @@ class SurfaceTracker:
     vertex: the pull fades with the rest pull's length, to nothing at ``rest_tolerance``
     (normalized units; the default is the reach of two steps of 0.02; None: no fading).
 
+    ``gate``: a trust of its own, ``gate(field, skinned points (S, 3)) -> (S,)`` in [0, 1], scales
+    each queried point's pull (e.g. a learned one, ``benchmarks/learned_gate.py``).
+
     With ``blend_tolerance`` the pull is also trusted only where skinning is a guess: where
     the blobs that carry a vertex move it to different places (a joint, a part its blobs share
     with a neighbour). Where they agree, skinning is exact up to the blobs' own motion, and
@@ -232,7 +235,7 @@ class SurfaceTracker:
         if blend_tolerance is not None and not blend_tolerance > 0:
             raise ValueError(f"blend_tolerance must be positive or None (no gate); got {blend_tolerance!r}")
         self.blend_tolerance = blend_tolerance
-        self.gate = gate  # (field, skinned points (S, 3)) -> trust of each point's pull (S,) in [0, 1]
+        self.gate = gate
         W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) welded points the decoder is asked at; None: all
@@ -346,7 +349,10 @@ class SurfaceTracker:
                     err = self.rest_pull.norm(dim=-1, keepdim=True)  # (S, 1)
                     pull = pull * (1.0 - err / self.rest_tolerance).clamp(min=0.0)
             if self.gate is not None:
-                pull = pull * self.gate(field, start)[:, None].to(pull)
+                trust = self.gate(field, start).detach().to(pull).reshape(-1)
+                if len(trust) != len(start):
+                    raise ValueError(f"the gate gave {len(trust)} trusts for {len(start)} points")
+                pull = pull * trust.clamp(0.0, 1.0)[:, None]
             if self.blend_tolerance is not None:
                 spread = blend_spread(self.points[self._sub], w, self.rest, posed, start)  # (S,)
                 pull = pull * (spread / self.blend_tolerance).clamp(max=1.0)[:, None]

@@ -97,6 +97,14 @@ CENTRE_TURNS: float | None = None
 ShapeInput = trimesh.Trimesh | np.ndarray | tuple
 
 
+def face_vertices(vertices: np.ndarray, faces: np.ndarray | None) -> np.ndarray:
+    """The vertices a mesh's faces use (all of them for a point cloud: no faces). (V, 3) -> (U, 3)"""
+    vertices = np.asarray(vertices, np.float64)
+    if faces is None or not np.size(faces):
+        return vertices
+    return vertices[np.unique(np.asarray(faces, np.int64))]
+
+
 @dataclass(frozen=True)
 class Normalization:
     """Object space <-> normalized space: p_norm = (p_obj − center) / extent."""
@@ -117,10 +125,7 @@ class Normalization:
         """Of a mesh: the box of the vertices its faces use, so that a stray vertex (one no face
         uses, as modelling leaves them) does not shrink the shape in the normalized cube; of a
         point cloud (no faces), of all its points. Faces must index the vertices."""
-        vertices = np.asarray(vertices, np.float64)
-        if faces is not None and np.size(faces):
-            vertices = vertices[np.unique(np.asarray(faces, np.int64))]
-        return cls.of_points(vertices)
+        return cls.of_points(face_vertices(vertices, faces))
 
     def to_normalized(self, points: np.ndarray) -> np.ndarray:
         return (np.asarray(points, np.float64) - np.asarray(self.center)) / self.extent
@@ -401,7 +406,7 @@ def rest_fit_points(vertices: np.ndarray, faces: np.ndarray, n: int = 8192, pad:
     whether each is inside (``mesh_inside``): the truth ``Rigger.rest_iou`` scores against.
     Shapes: -> points (n, 3), inside (n,) bool"""
     verts = _finite_array(vertices, "mesh vertices", (-1, 3))
-    used = verts[np.unique(np.asarray(faces, np.int64))] if np.size(faces) else verts  # stray vertices aside
+    used = face_vertices(verts, faces)  # stray vertices aside
     norm = Normalization.of_points(used)
     lo, hi = used.min(0) - pad * norm.extent, used.max(0) + pad * norm.extent
     points = np.random.default_rng(seed).uniform(lo, hi, (n, 3))

@@ -555,7 +555,7 @@ def exported_poses(sc, obj, checkpoint, path):
     return root, api.export_poses(sc, root, path)
 
 
-def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene):
+def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene, capsys):
     sc, obj = scene
     root, poses = exported_poses(sc, obj, checkpoint, tmp_path / "poses.json")
     toy_rest().export(tmp_path / "toy.ply")
@@ -575,6 +575,15 @@ def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene):
     assert canor_blender.cli.main(again) == 0
     assert (tmp_path / "again" / "toy_canor_canor.blend").exists() and (out / "toy_canor.blend").read_bytes() == before
     assert np.allclose(cache.read_pc2(next((tmp_path / "again").glob("*.pc2")))[0], frames, atol=1e-5)
+    # A mesh the rig made (its remesh), named with --object: one line naming the rig's mesh.
+    root = next(o for o in bpy.data.objects if o.canor.role == "ROOT")
+    made = api.new_mesh_object(bpy.context.scene.collection, "made", toy_rest().vertices, toy_rest().faces)
+    made.canor.role, made.parent = "REMESH", root
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "made.blend"))
+    assert canor_blender.cli.main(["--mesh", str(tmp_path / "made.blend"), "--object", "made", "--model", checkpoint,
+                                   "--poses", str(poses), "--out", str(tmp_path / "made_out")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is made by the rig" in err[0] and "--object 'toy'" in err[0], err
 
 
 def test_cli_glb_frames_come_back_upright_through_blenders_importer(checkpoint, tmp_path, scene):

@@ -101,9 +101,13 @@ def test_a_stray_vertex_no_face_uses_changes_neither_the_rig_nor_its_fit_score(r
     assert a.normalization == b.normalization and torch.equal(a.blobs.x, b.blobs.x)
     got, want = rest_fit_points(strayed.vertices, strayed.faces), rest_fit_points(toy_mesh.vertices, toy_mesh.faces)
     assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
-    # The stray vertex is still re-posed (carried by the blobs), and the mesh with it.
-    moved = rigger.tracker(b, strayed.vertices, strayed.faces, iterations=0)(None)
-    assert moved.shape == strayed.vertices.shape and np.allclose(moved, strayed.vertices, atol=1e-5)
+    # The stray vertex is still re-posed: every blob moved by d carries it (and the mesh) by d.
+    d = np.array([0.05, -0.02, 0.1])
+    rest = b.rest_pose()
+    shifted = Pose(rest.location + d, rest.rotation, rest.scale)
+    for options in ({"iterations": 0}, {}):
+        moved = rigger.tracker(b, strayed.vertices, strayed.faces, **options)(shifted)
+        assert np.isfinite(moved).all() and np.allclose(moved[-1], far[0] + d, atol=1e-4)
 
 
 def test_averaged_draws_steady_the_blobs_across_seeds(rigger, toy_mesh):

@@ -148,7 +148,7 @@ def procedural_sequence(category: str, identity: int, sequence: int, spec: Sampl
             sdf = cat.frame_sdf(identity, sequence, t)
             mesh = sdf_frame_mesh(sdf, spec)
             if norm is None:
-                norm = Normalization.of_points(np.asarray(mesh.vertices))
+                norm = Normalization.of_shape(mesh.vertices, mesh.faces)  # as the rig reads it
             inside = lambda p, sdf=sdf: (sdf(torch.from_numpy(p)) < 0).numpy()  # noqa: E731
             frames.append(preprocess_frame(mesh, inside, norm, spec, rng, uniform))
     return stack_frames(f"{category}/id{identity:03d}/seq{sequence}", frames, norm)
@@ -407,7 +407,7 @@ def mesh_sequence_samples(seq, spec: SampleSpec, seed: int = 0) -> SequenceSampl
     is the generalized winding number, robust to meshes that are not watertight."""
     from .geometry import winding_inside
 
-    norm = Normalization.of_points(seq.vertices[0].astype(np.float64))
+    norm = Normalization.of_shape(seq.vertices[0], seq.faces)  # as the rig reads it
     rng = np.random.default_rng([seed, zlib.crc32(seq.name.encode())])
     uniform = uniform_pool(spec, rng)
     frames = []

@@ -68,8 +68,8 @@ def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_poin
                    seed: int = 0) -> dict[str, float]:
     """Rest IoU, and mean re-pose / unchanged / blob-skinning IoU over evenly spaced targets."""
     source = seq.frames[0]
-    norm = Normalization.of_points(np.asarray(source.mesh.vertices))
     rig = rigger.rig(source.mesh, seed=seed)
+    norm = rig.normalization  # the rig's space (a stray vertex aside: Normalization.of_shape)
     src_v = np.asarray(source.mesh.vertices)
     pad = BOX_PAD * norm.extent  # BOX_PAD is in normalized units
     pts = rest_points(rigger, rig, src_v, norm, n_points, seed)
