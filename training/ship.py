@@ -35,7 +35,7 @@ import torch
 
 from canor_core import CanorConfig, Rigger
 from canor_core.errors import CanorError
-from canor_core.inference import MODELS_DIR
+from canor_core.inference import MODELS_DIR, Normalization
 
 from .evaluate import (
     METHOD_NAMES,
@@ -87,7 +87,7 @@ def blob_sanity(rigger: Rigger, sequences: list[EvalSequence], max_targets: int 
     for seq in sequences:
         source = seq.frames[0]
         rig = rigger.rig(source.mesh)
-        norm = rig.normalization  # the rig's space (a stray vertex aside: Normalization.of_shape)
+        norm = Normalization.of_shape(source.mesh.vertices, source.mesh.faces)  # as the rig reads it
         opacity.append(rig.opacity())
         by_parts = source.parts is not None
         targets = [t for t in range(1, len(seq.frames))  # frames of one skinned mesh (not marching cubes)
