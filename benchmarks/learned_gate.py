@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
+from canor_core.deform import weld_vertices  # noqa: E402
 from canor_core.inference import MODELS_DIR, Normalization, surface_samples  # noqa: E402
 from training.evaluate import card_test_clips, evaluate_sequence, run_test_sequences, target_frames  # noqa: E402
 
@@ -66,10 +67,10 @@ def clip_rows(rigger: Rigger, seq, max_targets: int) -> tuple[np.ndarray, np.nda
         d_keep = truth.query(norm.to_normalized(ungated(pose)))[0]
         p_skin = norm.to_normalized(skinned(pose))
         d_skin = truth.query(p_skin)[0]
-        if copies is None:  # welded points: the first copy of each position
-            _, first, copies = np.unique(np.round(norm.to_normalized(src.mesh.vertices), 6), axis=0,
-                                         return_index=True, return_inverse=True)
-        delta = np.bincount(copies.ravel(), d_keep - d_skin) / np.bincount(copies.ravel())
+        if copies is None:  # welded points, as the tracker welds them; the first copy of each
+            copies = weld_vertices(norm.to_normalized(src.mesh.vertices), 1e-6)[0]
+            first = np.unique(copies, return_index=True)[1]
+        delta = np.bincount(copies, d_keep - d_skin) / np.bincount(copies)
         with torch.no_grad():
             field = rigger.field(rigger._decode(rig, posed, 1))
         feats.append(query_features(rigger, field, torch.as_tensor(p_skin[first], dtype=torch.float32)).numpy())

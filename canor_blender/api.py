@@ -665,14 +665,15 @@ def bake(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None
     def printer(phase: str) -> cache.Progress:  # its clock starts when its phase does
         return cache.Progress(f"baking '{root.name}' ({mode.lower()})" + ("" if phase == FRAMES else f", {phase}"), n)
 
+    warn = warn or (lambda text: print(f"[canor] '{root.name}': {text}"))
     shown = printer(FITTING if mode == "REMESH" and MESH_FIT else FRAMES)
     steps = bake_steps(scene, root, frame_start, frame_end, mode, resolution)
-    while True:
+    while True:  # not a for loop: the generator's return value is its warnings
         try:
             step = next(steps)
         except StopIteration as done:
             for line in done.value:
-                (warn or (lambda text: print(f"[canor] '{root.name}': {text}")))(line)
+                warn(line)
             return cache_file(root, mode)
         if progress is not None:
             progress(step)

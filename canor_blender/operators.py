@@ -27,6 +27,14 @@ def _fail(op, exc: Exception) -> set[str]:
     return {"CANCELLED"}
 
 
+def _report_done(op, done: str, warnings: list[str]) -> None:
+    """Report a finished operation in one line, with what the user should know about it."""
+    if warnings:
+        op.report({"WARNING"}, f"{done}, but {'; '.join(warnings)}")
+    else:
+        op.report({"INFO"}, done)
+
+
 def _active_rig(context) -> bpy.types.Object:
     root = api.rig_of(context.active_object)
     if root is None:
@@ -69,12 +77,8 @@ class CANOR_OT_rig(bpy.types.Operator):
             return _fail(self, exc)
         picked = f" (Auto picked '{root.canor.model}': best rest fit)" if "canor_model_scores" in root else ""
         done = f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs{picked}"
-        warning = "; ".join(w for w in (models.poor_fit_warning(root.get("canor_fit", 1.0)),
-                                        _left_out(others)) if w)
-        if warning:
-            self.report({"WARNING"}, f"{done}, but {warning}")
-        else:
-            self.report({"INFO"}, done)
+        _report_done(self, done, [w for w in (models.poor_fit_warning(root.get("canor_fit", 1.0)),
+                                              _left_out(others)) if w])
         return {"FINISHED"}
 
 
@@ -147,14 +151,8 @@ class CANOR_OT_bake(bpy.types.Operator):
             path = api.bake(context.scene, root, start, end, mode, res, warn=warnings.append)
         except Exception as exc:  # noqa: BLE001 - the cache is written only when all frames succeeded
             return _fail(self, exc)
-        self._report_baked(f"CANOR: baked frames {start}-{end} to {path}", warnings)
+        _report_done(self, f"CANOR: baked frames {start}-{end} to {path}", warnings)
         return {"FINISHED"}
-
-    def _report_baked(self, done: str, warnings: list[str]) -> None:
-        if warnings:
-            self.report({"WARNING"}, f"{done}, but {'; '.join(warnings)}")
-        else:
-            self.report({"INFO"}, done)
 
     def invoke(self, context, event):
         if bpy.app.background:
@@ -192,7 +190,7 @@ class CANOR_OT_bake(bpy.types.Operator):
             step = next(self._steps)
         except StopIteration as baked:
             self._finish(context)
-            self._report_baked(f"CANOR: baked frames {self._range[0]}-{self._range[1]}", baked.value)
+            _report_done(self, f"CANOR: baked frames {self._range[0]}-{self._range[1]}", baked.value)
             return {"FINISHED"}
         except Exception as exc:  # noqa: BLE001
             self._finish(context)

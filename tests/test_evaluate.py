@@ -7,6 +7,7 @@ import trimesh
 
 from canor_core import Blobs, Rigger
 from canor_core.deform import blob_skinning
+from canor_core.inference import Normalization
 from training.evaluate import evaluate, evaluate_sequence, markdown_table, procedural_test_sequences
 
 
@@ -81,7 +82,7 @@ def test_iou_points_are_drawn_per_target_in_a_tight_box_holding_every_shape_what
     evaluate_sequence(rigger, seq, 2, 32, methods=("blob_skinning",))
     assert len(every) == 2 and all(np.array_equal(a[1], b[1]) for a, b in zip(every, drawn, strict=True))
     assert not np.array_equal(every[0][1], every[1][1])  # one draw per target
-    norm = ev.Normalization.of_points(np.asarray(seq.frames[0].mesh.vertices))
+    norm = Normalization.of_points(np.asarray(seq.frames[0].mesh.vertices))
     for t, (sets, points) in zip((1, 2), every, strict=True):
         lo, hi = points.min(0), points.max(0)
         target = norm.to_normalized(seq.frames[t].mesh.vertices)

@@ -30,7 +30,7 @@ import trimesh
 
 from canor_core import Rigger
 from canor_core.deform import blob_skinning
-from canor_core.inference import MESH_EDGE_STEPS, MESH_FIT, MESH_SLOPE, Normalization, surface_samples
+from canor_core.inference import MESH_EDGE_STEPS, MESH_FIT, MESH_SLOPE, surface_samples
 
 from .data import SampleSpec, sdf_frame_mesh
 from .geometry import nearest_parts, winding_inside
@@ -217,7 +217,7 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         raise ValueError(f"unknown methods {unknown} (known: {', '.join(METHODS)})")
     source = seq.frames[0]
     rig = rigger.rig(source.mesh, seed=seed)
-    norm = Normalization.of_shape(source.mesh.vertices, source.mesh.faces)  # as the rig reads it
+    norm = rig.normalization
     rest_verts = norm.to_normalized(source.mesh.vertices)
     if "source_unchanged" in methods:
         src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))

@@ -69,7 +69,7 @@ def gauge_sequence(rigger: Rigger, seq: EvalSequence, n_targets: int = 4, n_poin
     """Rest IoU, and mean re-pose / unchanged / blob-skinning IoU over evenly spaced targets."""
     source = seq.frames[0]
     rig = rigger.rig(source.mesh, seed=seed)
-    norm = Normalization.of_shape(source.mesh.vertices, source.mesh.faces)  # as the rig reads it
+    norm = rig.normalization
     src_v = np.asarray(source.mesh.vertices)
     pad = BOX_PAD * norm.extent  # BOX_PAD is in normalized units
     pts = rest_points(rigger, rig, src_v, norm, n_points, seed)
