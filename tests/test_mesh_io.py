@@ -139,6 +139,14 @@ def test_animated_glb_clips_through_blender(tmp_path):
     assert len(used) >= 12 and {"Head", "BackLeg.L", "BackLeg.R"} <= used, used
     pools = data.splits["train"][0]
     assert 0 < pools.near_occ.mean() < 1 and pools.grid_occ.max() > 0.3
+    # Preprocessed in two processes: the same pools, in the same order, and cached as well.
+    two, _ = load_mesh_category(cat, frame_step=8, max_frames=3, cache_dir=tmp_path / "cache2", workers=2,
+                                spec=SampleSpec(n_surface=256, n_uniform=256, n_near=256), log=lambda m: None)
+    for split, seqs in data.splits.items():
+        assert [s.name for s in two.splits[split]] == [s.name for s in seqs]
+        for a, b in zip(seqs, two.splits[split], strict=True):
+            assert np.array_equal(a.near, b.near) and np.array_equal(a.near_occ, b.near_occ)
+    assert len(list((tmp_path / "cache2").rglob("*.npz"))) == len(names)
 
 
 def test_animated_blend_file_gives_one_sequence_per_action(tmp_path):

@@ -168,6 +168,11 @@ def cached(path: Path | None, build: Callable[[], SequenceSamples]) -> SequenceS
     return samples
 
 
+def _cached_mesh(args) -> SequenceSamples:
+    path, seq, spec = args
+    return cached(path, lambda: mesh_sequence_samples(seq, spec))
+
+
 def _cached_procedural(args) -> SequenceSamples:
     category, identity, sequence, spec, max_frames, cache_dir = args
     path = None
@@ -458,10 +463,12 @@ def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str]
                        max_frames: int | None = None, spec: SampleSpec | None = None,
                        test_clips: int | None = None, seen_test: bool = True,
                        cache_dir: str | os.PathLike | None = "runs/cache", log: Callable[[str], None] = print,
-                       tracks: int = 0) -> tuple[CategoryData, dict[str, list]]:
+                       tracks: int = 0, workers: int = 1) -> tuple[CategoryData, dict[str, list]]:
     """A category folder of real sequences, preprocessed (cached per sequence and settings)
     and split (``split_mesh_sequences``). Returns the sample pools and the mesh sequences of
-    each split. ``tracks`` > 0: each sequence also gets that many ``surface_tracks``."""
+    each split. ``tracks`` > 0: each sequence also gets that many ``surface_tracks``.
+    ``workers`` > 1 preprocesses the sequences not yet cached in that many processes (one
+    thread each); the pools are the same as with one, since each sequence's seed is its own."""
     from .mesh_io import iter_category
 
     spec = spec or SampleSpec()
@@ -472,16 +479,31 @@ def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str]
     mesh_splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test)
     log(f"[data] {folder.name}: {len(meshes)} sequences of {len({m.identity for m in meshes})} identities ("
         + ", ".join(f"{k} {len(v)}" for k, v in mesh_splits.items()) + ")")
+    def cache_path(seq) -> Path | None:
+        digest = hashlib.sha256(seq.vertices.tobytes() + seq.faces.tobytes()).hexdigest()[:16]
+        return (Path(cache_dir) / f"mesh-{spec.key()}" / f"{seq.name.replace('/', '--')}-{digest}.npz"
+                if cache_dir is not None else None)
+
     splits: dict[str, list[SequenceSamples]] = {}
     done = 0
     n_used = sum(len(v) for v in mesh_splits.values())
+    built: dict[str, SequenceSamples] = {}
+    missing = [seq for seqs in mesh_splits.values() for seq in seqs
+               if cache_dir is None or not cache_path(seq).exists()]
+    if workers > 1 and len(missing) > 1:
+        log(f"[data] preprocessing {len(missing)} sequences in {workers} processes")
+        with ProcessPoolExecutor(workers, initializer=torch.set_num_threads, initargs=(1,)) as pool:
+            jobs = [(cache_path(seq), seq, spec) for seq in missing]
+            for k, (seq, samples) in enumerate(zip(missing, pool.map(_cached_mesh, jobs), strict=True), 1):
+                built[seq.name] = samples
+                if k % 10 == 0 or k == len(missing):
+                    log(f"[data] {k}/{len(missing)} sequences preprocessed")
     for split, seqs in mesh_splits.items():
         splits[split] = []
         for seq in seqs:
-            digest = hashlib.sha256(seq.vertices.tobytes() + seq.faces.tobytes()).hexdigest()[:16]
-            path = (Path(cache_dir) / f"mesh-{spec.key()}" / f"{seq.name.replace('/', '--')}-{digest}.npz"
-                    if cache_dir is not None else None)
-            samples = cached(path, lambda seq=seq: mesh_sequence_samples(seq, spec))
+            samples = built.pop(seq.name, None)
+            if samples is None:
+                samples = cached(cache_path(seq), lambda seq=seq: mesh_sequence_samples(seq, spec))
             if tracks:
                 norm = Normalization(tuple(float(c) for c in samples.center), float(samples.extent))
                 samples.tracks = surface_tracks(seq, norm, tracks)

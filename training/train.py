@@ -340,7 +340,7 @@ def load_data(cfg: TrainConfig, log=print) -> CategoryData:
     if cfg.data_dir:
         data, _ = load_mesh_category(cfg.data_dir, cfg.test_identities, cfg.frame_step, cfg.max_frames,
                                      spec=spec, test_clips=cfg.test_clips, seen_test=cfg.test_seen_clips,
-                                     cache_dir=cfg.cache_dir, log=log,
+                                     cache_dir=cfg.cache_dir, log=log, workers=cfg.data_workers,
                                      tracks=max(TRACK_POOL, cfg.skin_tracks) if cfg.skin_tracks else 0)
         if cfg.mix_category is not None:
             mixed = load_procedural(cfg.mix_category, cfg.mix_identities, cfg.sequences_per_identity,
