@@ -262,6 +262,8 @@ class CANOR_OT_convert_armature(bpy.types.Operator):
 
     def execute(self, context):
         workspace = context.workspace  # the status bar; None headless
+        # The cursor's progress number redraws while this blocks (the status bar does not).
+        wm = context.window_manager if context.window is not None else None
 
         def say(msg: str) -> None:
             if workspace is not None:
@@ -269,13 +271,19 @@ class CANOR_OT_convert_armature(bpy.types.Operator):
             else:
                 print(f"CANOR: {msg}")
 
+        if wm is not None:
+            wm.progress_begin(0, 100)
         try:
-            obj = skeleton.convert_to_armature(context.scene, _active_rig(context), n_poses=self.poses, progress=say)
+            obj = skeleton.convert_to_armature(
+                context.scene, _active_rig(context), n_poses=self.poses, progress=say,
+                fraction=None if wm is None else lambda done: wm.progress_update(round(100 * done)))
         except Exception as exc:  # noqa: BLE001 - nothing was changed
             return _fail(self, exc)
         finally:
             if workspace is not None:
                 workspace.status_text_set(None)
+            if wm is not None:
+                wm.progress_end()
         fit = json.loads(obj["canor_fit"])
         e = fit["errors"].get(fit["chosen"], {}) if fit.get("chosen") else {}
         detail = f"; held-out vertex error mean {e['mean']:.3g}, 95th percentile {e['p95']:.3g}" if e else ""

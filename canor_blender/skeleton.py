@@ -29,6 +29,9 @@ from . import api, cache
 ROOT_BONE = "CANOR root"
 ARMATURE_MODIFIER = "CANOR Armature"
 FIT_SCENE_POSES = 16  # at most this many of the scene's animated frames join the sampled poses
+# Shares of a conversion's progress bar at the end of re-posing the sample poses and of
+# skinning the mesh (the weights' fit between them); the keying of the frames takes the rest.
+REPOSE_SHARE, SKIN_SHARE = 0.8, 0.9
 
 
 def bone_name(k: int) -> str:
@@ -69,8 +72,12 @@ def _edit_bones(obj: bpy.types.Object, build: Callable[[bpy.types.Armature], Non
 
 def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int | None = None,
                         frame_end: int | None = None, n_poses: int = 32, n_held_out: int = 8, seed: int = 0,
-                        progress: Callable[[str], None] | None = None) -> bpy.types.Object:
+                        progress: Callable[[str], None] | None = None,
+                        fraction: Callable[[float], None] | None = None) -> bpy.types.Object:
     """Convert a rig into an armature driving its mesh (see the module doc). -> the armature
+
+    ``progress`` takes messages, ``fraction`` the share of the work done (0 to 1, rising), for
+    a progress bar: the sample poses' re-posing is most of it on a large mesh.
 
     ``n_poses`` sampled poses (plus up to 16 of the scene's animated frames) fit the weights,
     ``n_held_out`` more measure them; the result is stored on the armature as
@@ -81,6 +88,7 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
     from canor_core.armature import bone_frames, fit_rig_skin
 
     say = progress or (lambda msg: print(f"CANOR: {msg}"))
+    share = fraction or (lambda done: None)
     blobs = api.blobs_of(root)
     rigger, rig = api.load_rig(root)
     source = root.canor.source
@@ -110,7 +118,8 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
         scene_poses = [p for _, p in api.frame_poses(scene, root, _spread_frames(frames, FIT_SCENE_POSES))]
     try:
         fit = fit_rig_skin(rigger, rig, verts, tris, n_poses=n_poses, n_held_out=n_held_out,
-                           extra_poses=scene_poses, seed=seed, progress=say)
+                           extra_poses=scene_poses, seed=seed, progress=say,
+                           on_pose=lambda done, total: share(REPOSE_SHARE * done / total))
     except CanorError as exc:
         raise api.RigError(str(exc)) from None
     rest_frames = bone_frames(rig, rigger)[0]  # (K, 4, 4), the mesh's object space
@@ -155,7 +164,9 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
     try:
         _edit_bones(obj, build)
         _skin_mesh(source, obj, fit.weights, used)
-        _key_animation(scene, root, blobs, obj, frames, rigger, rig, mesh_world, follow_inverse, used)
+        share(SKIN_SHARE)
+        _key_animation(scene, root, blobs, obj, frames, rigger, rig, mesh_world, follow_inverse, used,
+                       lambda done: share(SKIN_SHARE + (1.0 - SKIN_SHARE) * done / len(frames)))
     except Exception:
         _undo_skin(source, restore["groups"])
         _delete_armature(obj)
@@ -189,7 +200,8 @@ def _skin_mesh(source: bpy.types.Object, obj: bpy.types.Object, weights: np.ndar
 
 
 def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, mesh_world: Matrix,
-                   follow_inverse: Matrix | None, used: list[int]) -> None:
+                   follow_inverse: Matrix | None, used: list[int],
+                   keyed: Callable[[int], None] = lambda done: None) -> None:
     """Bone keyframes on every frame: the root bone takes the rig root's motion (as the Child
     Of constraint moved the mesh), each blob bone its blob's motion from rest."""
     from canor_core.armature import bone_frames
@@ -221,6 +233,7 @@ def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, mesh_wor
                 basis = np.linalg.inv(rest[k]) @ motion[k] @ rest[k]
                 key(pose_bones[bone_name(k)], Matrix(basis.tolist()), f)
             progress(i + 1)
+            keyed(i + 1)
 
 
 def _delete_armature(obj: bpy.types.Object) -> None:

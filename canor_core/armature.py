@@ -264,10 +264,12 @@ def fit_skin(rig: Rig, rigger: Rigger, vertices: np.ndarray, faces: np.ndarray |
 
 def fit_rig_skin(rigger: Rigger, rig: Rig, vertices: np.ndarray, faces: np.ndarray | None,
                  n_poses: int = 32, n_held_out: int = 8, extra_poses: Sequence[Pose] = (), seed: int = 0,
-                 progress: Callable[[str], None] | None = None, **options) -> SkinFit:
+                 progress: Callable[[str], None] | None = None,
+                 on_pose: Callable[[int, int], None] | None = None, **options) -> SkinFit:
     """Sample poses (plus ``extra_poses``, e.g. the ones keyframed in a scene), re-pose the mesh
     with the rig's tracker ("keep my mesh") in each, and fit the weights (``fit_skin``);
-    ``n_held_out`` more sampled poses measure the fit."""
+    ``n_held_out`` more sampled poses measure the fit. ``on_pose(done, total)`` is called after
+    each re-pose (most of the time on a large mesh), for a progress bar."""
     say = progress or (lambda msg: None)
     move = rigger.tracker(rig, vertices, faces)
     sampled = sample_poses(rig, n_poses + n_held_out, seed)
@@ -276,6 +278,8 @@ def fit_rig_skin(rigger: Rigger, rig: Rig, vertices: np.ndarray, faces: np.ndarr
     targets = []
     for i, pose in enumerate(train + held):
         targets.append(move(pose))
+        if on_pose is not None:
+            on_pose(i + 1, len(train) + len(held))
         if (i + 1) % 8 == 0 or i + 1 == len(train) + len(held):
             say(f"re-posed {i + 1}/{len(train) + len(held)} sample poses")
     return fit_skin(rig, rigger, vertices, faces, train, targets[:len(train)], held, targets[len(train):],

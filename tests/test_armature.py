@@ -211,7 +211,12 @@ def test_remove_rig_also_removes_its_armature(tmp_path, checkpoint):
     m0 = np.asarray(obj.matrix_world).copy()
     root = api.rig_object(obj, checkpoint)
     animate(root)
-    skeleton.convert_to_armature(sc, root, n_poses=8, n_held_out=2)
+    shares = []
+    skeleton.convert_to_armature(sc, root, n_poses=8, n_held_out=2, fraction=shares.append)
+    # The progress bar: rising from the first re-pose to the last keyed frame, ending full.
+    n_frames = sc.frame_end - sc.frame_start + 1
+    assert shares == sorted(shares) and 0.0 < shares[0] and shares[-1] == 1.0
+    assert len(shares) >= 10 + 1 + n_frames  # every pose re-posed (at least 10), the skin, every frame
     api.remove_rig(root)
     assert [o.name for o in bpy.data.objects] == ["toy"] and not bpy.data.armatures
     assert len(obj.vertex_groups) == 0 and len(obj.modifiers) == 0 and len(obj.constraints) == 0
