@@ -5,9 +5,11 @@ script and ``blender -c canor_repose`` give the same result. Errors meant for th
 ``RigError`` with a one-line message.
 
 A rig is a root empty placed like the mesh object, with one child empty per blob. An
-empty's transform relative to the root is the blob's pose in the mesh's object space; its
-scale is the blob's radii relative to their geometric mean (the ellipsoid shown), so
-scaling an empty resizes that part.
+empty's transform relative to the root is the blob's pose in the rig's space: the mesh's object
+space turned by the rig's turn (``upright_turn``: the mesh's world orientation snapped to axes,
+so that a mesh whose object transform holds an axis conversion, as an OBJ import's does, is read
+upright; the identity for most meshes). An empty's scale is the blob's radii relative to their
+geometric mean (the ellipsoid shown), so scaling an empty resizes that part.
 """
 
 from __future__ import annotations
@@ -51,6 +53,55 @@ def mesh_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
     if len(obj.data.vertices) == 0 or len(obj.data.polygons) == 0:
         raise RigError(f"mesh '{obj.name}' has no faces to rig")
     return mesh_data(obj.data)
+
+
+def upright_turn(world: Matrix) -> np.ndarray:
+    """The rig's turn for a mesh placed by ``world`` (its world matrix): the quarter turn U (3, 3)
+    that takes the object's axis pointing most nearly up in the world to Z (the identity when
+    that is the object's own Z, as for most meshes). The rig reads the mesh as U · (object-space
+    vertices), upright as the models were trained. Blender's OBJ importer (and FBX files from
+    Y-up tools) leave the vertices as written and stand the object up by its transform: read in
+    object space, such a character lies on its back and every model fits it worse. Only the up
+    axis is read, so a mesh turned about Z for a shot is rigged as before; a signed axis
+    permutation, so that the root (the mesh's world matrix times Uᵀ) stays a plain location,
+    rotation and scale."""
+    m = np.array(world.to_3x3(), np.float64)  # column j: the object's axis j in the world
+    norms = np.linalg.norm(m, axis=0)
+    if not (np.all(np.isfinite(m)) and norms.min() > 1e-12):
+        return np.eye(3)
+    up = m[2] / norms  # how far up each object axis points
+    j = int(np.argmax(np.abs(up)))
+    a = np.zeros(3)
+    a[j] = 1.0 if up[j] >= 0 else -1.0  # the object axis that is up
+    if j == 2:
+        return np.eye(3) if a[2] > 0 else np.diag([1.0, -1.0, -1.0])  # upside down: half a turn about X
+    k = np.cross(a, [0.0, 0.0, 1.0])  # a quarter turn about k takes a to Z: I + K + K²
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + K + K @ K
+
+
+def rig_turn(root: bpy.types.Object) -> np.ndarray:
+    """The rig's turn U (3, 3): rig space = U · the mesh's object space (``upright_turn``)."""
+    return np.array(root.canor.rig_turn, np.float64).reshape(3, 3)
+
+
+def turn_matrix(turn: np.ndarray) -> Matrix:
+    """Uᵀ as a 4 × 4 matrix: rig space -> the mesh's object space."""
+    m = Matrix.Identity(4)
+    for i in range(3):
+        for j in range(3):
+            m[i][j] = float(turn[j, i])
+    return m
+
+
+def to_rig_space(root: bpy.types.Object, vertices: np.ndarray) -> np.ndarray:
+    """The mesh's object-space vertices (V, 3) in the rig's space."""
+    return np.asarray(vertices, np.float64) @ rig_turn(root).T
+
+
+def to_object_space(root: bpy.types.Object, vertices: np.ndarray) -> np.ndarray:
+    """Rig-space vertices (V, 3) in the mesh's object space (what its Mesh Cache plays)."""
+    return np.asarray(vertices, np.float64) @ rig_turn(root)
 
 
 def deforming_armatures(obj: bpy.types.Object) -> list[str]:
@@ -234,6 +285,9 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
         raise RigError(f"'{obj.name}' is deformed by its {' and '.join(armatures)}: CANOR rigs the mesh's "
                        f"rest shape, and the armature would deform the bake again; {fix} first")
     bpy.context.view_layer.update()  # the world matrices of objects a script just moved
+    world = obj.matrix_world.copy()
+    turn = upright_turn(world)
+    verts = np.asarray(verts, np.float64) @ turn.T  # the rig's space
     scores = None
     try:
         if model == models.AUTO:
@@ -252,10 +306,11 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     root.empty_display_type = "PLAIN_AXES"
     root.empty_display_size = 0.25 * rig.normalization.extent
     collection.objects.link(root)
-    world = obj.matrix_world.copy()
-    root.matrix_world = world
+    to_object = turn_matrix(turn)
+    root.matrix_world = world @ to_object
     p = root.canor
     p.role, p.rig_id, p.source, p.model = "ROOT", uuid.uuid4().hex[:10], obj, model
+    p.rig_turn = turn.reshape(-1).tolist()
     p.rig_json = json.dumps(rig.to_dict())
     if scores is not None:
         root["canor_model_scores"] = json.dumps([[name, round(score, 4)] for name, score in scores])
@@ -284,21 +339,21 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     for con in _follow_constraints(obj):
         obj.constraints.remove(con)
     _remove_cache_modifier(obj)
-    _take_parent(obj, root, world)
+    _take_parent(obj, root, world, to_object)
     follow = obj.constraints.new("CHILD_OF")
     follow.name = FOLLOW_CONSTRAINT
     follow.target = root
-    # the root's own world matrix: the mesh's under the same parent, else without what an
-    # object's location, rotation and scale cannot hold (shear)
+    # the root's own world matrix: the mesh's (turned) under the same parent, else without what
+    # an object's location, rotation and scale cannot hold (shear)
     placed = world if root.parent is not None else Matrix.LocRotScale(*world.decompose())
-    follow.inverse_matrix = placed.inverted_safe()
+    follow.inverse_matrix = (placed @ to_object).inverted_safe()
     return root
 
 
 _PARENT_LINK = ("parent_type", "parent_bone")
 
 
-def _take_parent(obj: bpy.types.Object, root: bpy.types.Object, world: Matrix) -> None:
+def _take_parent(obj: bpy.types.Object, root: bpy.types.Object, world: Matrix, to_object: Matrix) -> None:
     """The root takes the mesh's place under its parent, if it has one, and the mesh follows the
     parent through the root: the rig moves with whatever moved the mesh, and the mesh, which the
     rig's Child Of constraint carries with the root, is not carried by its parent a second time.
@@ -327,7 +382,7 @@ def _take_parent(obj: bpy.types.Object, root: bpy.types.Object, world: Matrix) -
     root.parent = parent
     for name in _PARENT_LINK:
         setattr(root, name, link[name])
-    root.matrix_parent_inverse, root.matrix_basis = Matrix(link["inverse"]), Matrix(link["basis"])
+    root.matrix_parent_inverse, root.matrix_basis = Matrix(link["inverse"]), Matrix(link["basis"]) @ to_object
     root.canor.parent_json = json.dumps(link)
     root.canor.parent = parent
 
@@ -603,7 +658,7 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
     results = []
     if mode == "KEEP":
         verts, tris = mesh_arrays(source)
-        move = rigger.tracker(rig, verts, tris)
+        move = rigger.tracker(rig, to_rig_space(root, verts), tris)
     current = scene.frame_current
     try:
         if mode == "KEEP":
@@ -628,7 +683,7 @@ def bake_steps(scene: bpy.types.Scene, root: bpy.types.Object, frame_start: int,
     finally:
         scene.frame_set(current)
     if mode == "KEEP":
-        cache.write_pc2(path, np.stack(results).astype(np.float32), start=frame_start)
+        cache.write_pc2(path, to_object_space(root, np.stack(results)).astype(np.float32), start=frame_start)
         _attach_mesh_cache(source, path, frame_start)
         return []
     empty = [f for f, m in zip(frames, results, strict=True) if len(m.faces) == 0]

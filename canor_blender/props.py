@@ -30,6 +30,10 @@ class CanorObject(bpy.types.PropertyGroup):
     # The mesh's parent and its link, which the root takes while the mesh is rigged (JSON; empty if none).
     parent: PointerProperty(type=bpy.types.Object, description="the rigged mesh's parent")
     parent_json: StringProperty()
+    # Rig space = this turn (3 × 3, row-major; a signed axis permutation) · the mesh's object
+    # space: the mesh's world orientation when it was rigged (api.upright_turn). Rigs saved
+    # before it existed read the identity, as they were made.
+    rig_turn: FloatVectorProperty(size=9, default=(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0))
     # Blob only.
     blob_index: IntProperty(default=-1)
     rest_location: FloatVectorProperty(size=3)

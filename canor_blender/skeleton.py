@@ -112,6 +112,7 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
         raise api.RigError(f"frame range {frame_start}..{frame_end} is empty")
     frames = range(frame_start, frame_end + 1)
     verts, tris = api.mesh_arrays(source)
+    verts = api.to_rig_space(root, verts)  # the weights are per vertex, fitted where the rig reads them
 
     scene_poses = []
     if _animated(root, blobs):
@@ -122,7 +123,7 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
                            on_pose=lambda done, total: share(REPOSE_SHARE * done / total))
     except CanorError as exc:
         raise api.RigError(str(exc)) from None
-    rest_frames = bone_frames(rig, rigger)[0]  # (K, 4, 4), the mesh's object space
+    rest_frames = bone_frames(rig, rigger)[0]  # (K, 4, 4), the rig's space: the armature's
     used = [k for k in range(rig.n_blobs) if fit.bones[k]]
     radii = np.exp(np.log(rig.radii()).mean(1))
 
@@ -135,6 +136,8 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
         follow.enabled = False
     view_layer.update()
     mesh_world = source.matrix_world.copy()  # the mesh where it stands without the rig
+    # The armature stands where the root stood when rigged: its space is the rig's.
+    arm_world = mesh_world @ api.turn_matrix(api.rig_turn(root))
     # The root bone carries the root's motion only if the mesh followed the root (the rig's
     # Child Of, enabled); then world(t) = root(t) · inverse · mesh_world, as the constraint does.
     follow_inverse = follow.inverse_matrix.copy() if follow is not None and restore["follow"] else None
@@ -146,7 +149,7 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
     obj = bpy.data.objects.new(data.name, data)
     home = next((c for c in source.users_collection if source.name in c.all_objects), scene.collection)
     home.objects.link(obj)  # beside the mesh: in the view layer, so edit mode can reach it
-    obj.matrix_world = mesh_world
+    obj.matrix_world = arm_world
     obj.show_in_front = True
     obj.canor.role, obj.canor.rig_id, obj.canor.rig_root = "ARMATURE", root.canor.rig_id, root
 
@@ -165,7 +168,7 @@ def convert_to_armature(scene: bpy.types.Scene, root: bpy.types.Object, frame_st
         _edit_bones(obj, build)
         _skin_mesh(source, obj, fit.weights, used)
         share(SKIN_SHARE)
-        _key_animation(scene, root, blobs, obj, frames, rigger, rig, mesh_world, follow_inverse, used,
+        _key_animation(scene, root, blobs, obj, frames, rigger, rig, arm_world, follow_inverse, used,
                        lambda done: share(SKIN_SHARE + (1.0 - SKIN_SHARE) * done / len(frames)))
     except Exception:
         _undo_skin(source, restore["groups"])
@@ -199,16 +202,17 @@ def _skin_mesh(source: bpy.types.Object, obj: bpy.types.Object, weights: np.ndar
     source.modifiers.move(source.modifiers.find(ARMATURE_MODIFIER), 0)
 
 
-def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, mesh_world: Matrix,
+def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, arm_world: Matrix,
                    follow_inverse: Matrix | None, used: list[int],
                    keyed: Callable[[int], None] = lambda done: None) -> None:
     """Bone keyframes on every frame: the root bone takes the rig root's motion (as the Child
-    Of constraint moved the mesh), each blob bone its blob's motion from rest."""
+    Of constraint moved the mesh), each blob bone its blob's motion from rest. ``arm_world``:
+    the armature's world matrix (its space is the rig's)."""
     from canor_core.armature import bone_frames
 
     pose_bones = obj.pose.bones
     rest = {k: np.array(obj.data.bones[bone_name(k)].matrix_local) for k in used}  # as Blender made them
-    to_mesh = mesh_world.inverted_safe()
+    to_arm = arm_world.inverted_safe()
     previous: dict[str, object] = {}
 
     def key(pb, basis: Matrix, frame: int) -> None:
@@ -226,7 +230,7 @@ def _key_animation(scene, root, blobs, obj, frames: range, rigger, rig, mesh_wor
     with contextlib.closing(api.frame_poses(scene, root, frames)) as poses:  # puts the frame back
         for i, (f, pose) in enumerate(poses):
             key(pose_bones[ROOT_BONE], Matrix.Identity(4) if follow_inverse is None
-                else to_mesh @ root.matrix_world @ follow_inverse @ mesh_world, f)
+                else to_arm @ root.matrix_world @ follow_inverse @ arm_world, f)
             rest_m, posed_m = bone_frames(rig, rigger, pose)
             motion = posed_m @ np.linalg.inv(rest_m)  # (K, 4, 4) object space
             for k in used:

@@ -332,6 +332,51 @@ def test_a_parented_mesh_and_its_rig_move_with_the_parent_once(scene, checkpoint
         api.remove_rig(root)
 
 
+def test_a_mesh_stood_up_by_its_transform_is_rigged_upright(scene, checkpoint, tmp_path):
+    """Blender's OBJ importer keeps a Y-up file's vertices as written and stands the object up
+    by a quarter turn about X (checked here on a real import): the rig reads the mesh in its
+    world orientation, so it gets the rig of the same mesh modelled upright, blob for blob in the
+    world, and its bake and armature re-pose it as that one's do; the cache stays in the mesh's
+    own object space, and the poses (rig space) are the upright mesh's."""
+    from canor_blender import skeleton
+
+    sc, upright = scene
+    upright.location = (0.0, 0.0, 0.0)
+    rest = vertices(upright).astype(np.float64)
+    to_y_up = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # (x, y, z) -> (x, z, -y)
+    import trimesh
+
+    trimesh.Trimesh(rest @ to_y_up.T, np.asarray(toy_rest().faces), process=False).export(tmp_path / "toy_y_up.obj")
+    bpy.ops.wm.obj_import(filepath=str(tmp_path / "toy_y_up.obj"))
+    lying = bpy.context.selected_objects[0]
+    assert np.allclose(vertices(lying), rest @ to_y_up.T, atol=1e-6)  # as written ...
+    bpy.context.view_layer.update()
+    world = np.asarray(lying.matrix_world)
+    assert np.allclose(world[:3, :3] @ to_y_up, np.eye(3), atol=1e-6)  # ... and stood up by the object
+
+    rigs = [api.rig_object(o, checkpoint) for o in (upright, lying)]
+    assert np.allclose(api.rig_turn(rigs[0]), np.eye(3)) and np.allclose(api.rig_turn(rigs[1]), world[:3, :3], atol=1e-6)
+    assert rigs[0]["canor_fit"] == pytest.approx(rigs[1]["canor_fit"], abs=1e-3)
+    bpy.context.view_layer.update()
+    for a, b in zip(api.blobs_of(rigs[0]), api.blobs_of(rigs[1]), strict=True):
+        assert np.allclose(a.matrix_world, b.matrix_world, atol=1e-4)
+    for root in rigs:
+        move_blob(root, 0, (0.0, 0.0, 0.15))
+    api.export_poses(sc, rigs[0], tmp_path / "upright.json")
+    api.read_poses(tmp_path / "upright.json", rigs[1])  # the upright mesh's poses fit the turned rig
+    caches = [cache.read_pc2(api.bake(sc, root))[0] for root in rigs]
+    # In the mesh's own object space (not the rig's): the rest frame lies where its vertices do.
+    assert np.abs(caches[1][0] - vertices(lying)).max() < 0.01 < np.abs(caches[1][0] - rest).max()
+    for f in (0, 2):
+        assert np.allclose(caches[1][f] @ world[:3, :3].T, caches[0][f], atol=1e-4)  # the same, in the world
+    assert np.abs(caches[0][2] - caches[0][0]).max() > 1e-3  # (the blob moved the mesh)
+    for root in rigs:
+        skeleton.convert_to_armature(sc, root, n_poses=8, n_held_out=2)
+    sc.frame_set(3)
+    posed = [vertices(o, evaluated=True) @ np.asarray(o.matrix_world)[:3, :3].T for o in (upright, lying)]
+    assert np.allclose(posed[0], posed[1], atol=1e-4) and np.abs(posed[0] - rest).max() > 1e-3
+
+
 def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint, capfd):
     sc, obj = scene
     v0, m0 = vertices(obj).copy(), np.asarray(obj.matrix_world).copy()
