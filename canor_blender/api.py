@@ -570,10 +570,9 @@ def check_poses_fit(path: str | os.PathLike, doc: dict, root: bpy.types.Object) 
         extent = float(rig.get("normalization", {}).get("extent", 1.0))
         moved = float(np.abs(here - rest).max()) / max(extent, 1e-12)
         if not moved <= POSES_REST_TOLERANCE:
-            raise RigError(f"{path} was exported from a rig of another mesh (or of this one in another object "
-                           f"space, e.g. written with an axis conversion: Blender's OBJ exporter writes world space, "
-                           f"turned Y-up unless Up: Z, Forward: Y, so apply the object's transform first; "
-                           f".glb and .blend keep it): its rest blob centres "
+            raise RigError(f"{path} was exported from a rig of another mesh (or of this one read with other "
+                           f"axes: the batch command reads an .obj Y-up and a .ply or .stl Z-up, as Blender's "
+                           f"importers do; give a file's up axis with --up): its rest blob centres "
                            f"differ from those of rig '{root.name}' by up to {moved:.0%} of the mesh's size")
 
 

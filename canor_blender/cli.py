@@ -1,12 +1,14 @@
 """Batch re-posing: ``blender -b -c canor_repose ...``, or ``main([...])`` of this module
 (``bl_ext.<repo>.canor.cli`` once the extension is installed, ``canor_blender.cli`` in a checkout).
 
-Takes a mesh file (glTF / FBX through Blender's importers, anything else trimesh reads: its
-vertices as written, which is also the object space Blender's own OBJ, PLY and STL importers give
-the mesh; they put their axis conversion into the object's transform) or a .blend, a model,
-and a poses file (the JSON the add-on's "Export poses" writes); rigs the mesh, keyframes the
-blob empties from the poses, bakes, and writes a .blend with the animation and its cache, and
-optionally one mesh file per frame. An input already rigged (e.g. this command's own output) has
+Takes a mesh file (glTF, FBX, OBJ, PLY and STL through Blender's own importers, so the mesh
+comes in as *File > Import* brings it: an OBJ read Y-up, a PLY or STL Z-up, unless ``--up`` says
+otherwise; anything else trimesh reads, its vertices as written) or a .blend, a model, and a
+poses file (the JSON the add-on's "Export poses" writes); rigs the mesh, keyframes the blob
+empties from the poses, bakes, and writes a .blend with the animation and its cache, and
+optionally one mesh file per frame, written by Blender's exporters as *File > Export* writes the
+object (world space; UVs and normals kept; an OBJ frame Y-up and a PLY frame Z-up unless ``--up``
+says otherwise, a .glb Y-up). An input already rigged (e.g. this command's own output) has
 its rig replaced in the command's copy. Exit code 0 on success; 1 with a one-line reason on bad
 input, and then nothing is written: no .blend, cache or frame file is left behind, and one
 that was there (``--overwrite``) is put back.
@@ -46,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, default=128, help="marching-cubes resolution (remesh)")
     p.add_argument("--meshes", choices=("none", "obj", "ply", "glb"), default="none",
                    help="also write one mesh file per frame in this format")
+    p.add_argument("--up", choices=("y", "z"), help="the up axis of an .obj, .ply or .stl input and of .obj and "
+                   ".ply frames (default: as Blender's importers read them, an .obj Y-up, a .ply or .stl Z-up)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing output .blend (its caches go with it) and frame files of the same names")
@@ -53,9 +57,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 BLENDER_IMPORTERS = {".glb": "gltf", ".gltf": "gltf", ".fbx": "fbx"}  # read by Blender (Draco, skins)
-# Blender's Z-up object space -> glTF's Y-up: (x, y, z) -> (x, z, -y), the inverse of what
-# Blender's glTF importer does.
-Y_UP_FROM_Z_UP = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0), (0.0, -1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+# Read by Blender's own importers, with the axes given: the vertices as written, the object
+# turned upright by its transform (the rig reads it upright, api.upright_turn).
+AXIS_IMPORTERS = {".obj": "obj_import", ".ply": "ply_import", ".stl": "stl_import"}
+DEFAULT_UP = {".obj": "y", ".ply": "z", ".stl": "z", "obj": "y", "ply": "z"}  # Blender's importers' and exporters'
+AXES = {"y": {"forward_axis": "NEGATIVE_Z", "up_axis": "Y"}, "z": {"forward_axis": "Y", "up_axis": "Z"}}
+AXES_FRAMES = ("obj", "ply")  # frame formats written with those axes (.glb is Y-up by its spec)
 
 
 def _pick_mesh(path: Path, name: str | None) -> bpy.types.Object:
@@ -76,7 +83,31 @@ def _pick_mesh(path: Path, name: str | None) -> bpy.types.Object:
     return meshes[0]
 
 
-def _load_mesh_object(path: Path, name: str | None) -> bpy.types.Object:
+def _imported_mesh(path: Path, name: str | None, up: str | None) -> bpy.types.Object:
+    """An OBJ, PLY or STL file through Blender's importer, as File > Import reads it; the meshes
+    of an OBJ's several objects joined into one (or the one ``name`` picks), named after the file."""
+    importer = getattr(bpy.ops.wm, AXIS_IMPORTERS[path.suffix.lower()])
+    try:
+        importer(filepath=str(path), **AXES[up or DEFAULT_UP[path.suffix.lower()]])
+    except RuntimeError as exc:
+        raise api.RigError(f"cannot read {path} as a mesh ({str(exc).strip()[:200]})") from None
+    meshes = [o for o in bpy.context.scene.objects if o.type == "MESH" and len(o.data.polygons)]
+    if not meshes:
+        raise api.RigError(f"{path} holds no triangle mesh")
+    if name is not None:
+        return _pick_mesh(path, name)
+    if len(meshes) > 1:
+        view_layer = bpy.context.view_layer
+        for o in bpy.context.scene.objects:
+            o.select_set(o in meshes)
+        view_layer.objects.active = meshes[0]
+        bpy.ops.object.join()
+    obj = bpy.context.view_layer.objects.active if len(meshes) > 1 else meshes[0]
+    obj.name = obj.data.name = path.stem
+    return obj
+
+
+def _load_mesh_object(path: Path, name: str | None, up: str | None = None) -> bpy.types.Object:
     if not path.is_file():
         raise api.RigError(f"mesh file not found: {path}")
     suffix = path.suffix.lower()
@@ -95,6 +126,8 @@ def _load_mesh_object(path: Path, name: str | None) -> bpy.types.Object:
         except RuntimeError as exc:
             raise api.RigError(f"cannot read {path} ({str(exc).strip()[:200]})") from None
         return _pick_mesh(path, name)
+    if suffix in AXIS_IMPORTERS:
+        return _imported_mesh(path, name, up)
     import trimesh
 
     try:
@@ -143,39 +176,62 @@ def frame_mesh_paths(name: str, frames: list[int], folder: Path, fmt: str) -> li
 
 
 def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: Path, fmt: str,
-                       made: list[Path] | None = None) -> list[Path]:
-    """The object's evaluated mesh (modifiers and caches applied) at each frame, one file each
-    (``frame_mesh_paths``), in object space (a .glb turned Y-up, as glTF is). ``made``: each
-    file is added to it before it is written (so a job that fails on a frame knows what it had
-    started). -> the files written"""
-    import trimesh
-
+                       made: list[Path] | None = None, up: str | None = None) -> list[Path]:
+    """The object at each frame (modifiers and caches applied), one file each
+    (``frame_mesh_paths``), written by Blender's exporter as File > Export writes the object:
+    world space, its faces, UVs and normals kept; an .obj or .ply with the ``up`` axis ("y" or
+    "z"; default Blender's: an .obj Y-up, a .ply Z-up), a .glb Y-up as glTF is. So an OBJ input
+    comes back with its own axes, and every frame imports upright. A frame that decoded no
+    surface (a neural remesh) is an empty file of its format. ``made``: each file is added to
+    it before it is written (so a job that fails on a frame knows what it had started).
+    -> the files written"""
     folder.mkdir(parents=True, exist_ok=True)
+    axes = AXES[up or DEFAULT_UP.get(fmt, "y")]
+    view_layer = bpy.context.view_layer
+    for o in view_layer.objects:
+        o.select_set(o == obj)
+    view_layer.objects.active = obj
     written = []
     for f, path in zip(frames, frame_mesh_paths(obj.name, frames, folder, fmt), strict=True):
         scene.frame_set(f)
-        ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-        try:
-            verts, tris = api.mesh_data(ev.to_mesh())
-        finally:
-            ev.to_mesh_clear()
         if made is not None:
             made.append(path)
-        mesh = trimesh.Trimesh(verts, tris, process=False)
-        if fmt == "glb":
-            # glTF is Y-up (its spec) and Blender's importer turns it Z-up: written as Blender's
-            # object space it would lie on its back in every viewer. (OBJ and PLY frames keep the
-            # object space as written, which is how this command reads those formats.)
-            mesh.apply_transform(Y_UP_FROM_Z_UP)
-            glb = trimesh.Scene()
-            glb.add_geometry(mesh, geom_name=obj.name, node_name=obj.name)  # named as the object
-            glb.export(str(path))
-        elif fmt == "obj" and not len(tris):  # a remesh frame that decoded nothing: an OBJ readers accept
-            path.write_text(f"# {obj.name}, frame {f}: no surface\n")
-        else:
-            mesh.export(str(path))
+        ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        try:
+            if not len(ev.data.vertices):
+                _write_empty_frame(path, fmt, f"{obj.name}, frame {f}: no surface")
+            elif fmt == "obj":
+                bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
+                                      export_animation=False, export_materials=False, **axes)
+            elif fmt == "ply":
+                bpy.ops.wm.ply_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
+                                      export_uv=True, export_normals=True, ascii_format=False, **axes)
+            else:
+                bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
+                                          export_apply=True, export_animations=False, export_skins=False)
+        except RuntimeError as exc:
+            raise api.RigError(f"cannot write {path} ({str(exc).strip()[:200]})") from None
+        if not path.is_file():
+            raise api.RigError(f"cannot write {path} (Blender's {fmt} exporter wrote nothing)")
         written.append(path)
     return written
+
+
+def _write_empty_frame(path: Path, fmt: str, note: str) -> None:
+    """A frame with no surface, as an empty file of its format that readers accept."""
+    if fmt == "obj":
+        path.write_text(f"# {note}\n")
+        return
+    import numpy as np
+    import trimesh
+
+    empty = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), process=False)
+    if fmt == "glb":
+        scene = trimesh.Scene()
+        scene.add_geometry(empty, geom_name=path.stem, node_name=path.stem)
+        scene.export(str(path))
+    else:
+        empty.export(str(path))
 
 
 def _refuse_taken_frames(name: str, frames: list[int], folder: Path, fmt: str) -> None:
@@ -206,7 +262,9 @@ def repose(argv: list[str]) -> Path:
     if blend.exists() and not args.overwrite:
         raise api.RigError(f"{blend} exists; pass --overwrite to replace it")
     replaced = _caches_of(blend) if blend.is_file() else []
-    obj = _load_mesh_object(mesh_path, args.object)
+    if args.up is not None and mesh_path.suffix.lower() not in AXIS_IMPORTERS and args.meshes not in AXES_FRAMES:
+        raise api.RigError("--up is for .obj, .ply and .stl files (the input, or the frames of --meshes obj or ply)")
+    obj = _load_mesh_object(mesh_path, args.object, args.up)
     _drop_rig(obj)  # first: a rig converted to an armature takes its armature along
     _drop_armature(obj)
     scene = bpy.context.scene
@@ -236,7 +294,7 @@ def repose(argv: list[str]) -> Path:
             shown = obj if mode == "KEEP" else next(c for c in root.children if c.canor.role == "REMESH")
             if shown.name != shown_name and not args.overwrite:  # Blender renamed it (a name taken)
                 _refuse_taken_frames(shown.name, frames, out / "frames", args.meshes)
-            write_frame_meshes(scene, shown, frames, out / "frames", args.meshes, made=made)
+            write_frame_meshes(scene, shown, frames, out / "frames", args.meshes, made=made, up=args.up)
     for path in replaced:  # the replaced .blend's caches: the new .blend plays its own
         if path.resolve() != Path(cache).resolve():
             with contextlib.suppress(OSError):

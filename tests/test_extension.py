@@ -74,15 +74,16 @@ cli = importlib.import_module("bl_ext.user_default.canor.cli")
 import trimesh
 from training.toy import toy_rest
 mesh = toy_rest()
-for fmt in ("obj", "ply", "glb"):
+for fmt in ("ply", "glb"):
     mesh.export(str(work / f"toy.{fmt}"))
+mesh.export(str(work / "toy_z_up.obj"))  # an OBJ of Blender's Z-up coordinates, as written (trimesh)
 for o in list(bpy.data.objects):
     bpy.data.objects.remove(o)
 obj = api.new_mesh_object(bpy.context.scene.collection, "toy", mesh.vertices, mesh.faces)
 bpy.ops.wm.save_as_mainfile(filepath=str(work / "toy_scene.blend"))
-# An OBJ as Blender exports it by default (world space, turned Y-up): not the object space of the
-# rig the poses were made on, and the refusal says how to export it.
-bpy.ops.wm.obj_export(filepath=str(work / "toy_y_up.obj"), export_materials=False)
+# An OBJ as Blender exports it by default (turned Y-up, as OBJ files are): the command reads it
+# as Blender's importer does, upright, so the poses of the rig made on the Z-up mesh fit it.
+bpy.ops.wm.obj_export(filepath=str(work / "toy.obj"), export_materials=False)
 root = api.rig_object(obj, checkpoint)
 blob = next(c for c in root.children if c.canor.role == "BLOB")
 scene = bpy.context.scene
@@ -134,7 +135,8 @@ run("corrupt_model", work / "toy.obj", model=work / "corrupt.safetensors")
 (work / "out_frames_taken" / "frames").mkdir(parents=True)
 (work / "out_frames_taken" / "frames" / "toy_0003.obj").write_text("mine\n")
 run("frames_taken", work / "toy.obj", extra=("--meshes", "obj"))
-run("obj_y_up", work / "toy_y_up.obj")
+run("obj_z_up", work / "toy_z_up.obj", extra=("--up", "z"))  # a Z-up OBJ, said so
+run("obj_z_up_read_y_up", work / "toy_z_up.obj")  # ... not said: read Y-up, it lies down, refused
 out["frames_taken"]["kept"] = (work / "out_frames_taken" / "frames" / "toy_0003.obj").read_text()
 (work / "out_frames_blocked").mkdir()
 (work / "out_frames_blocked" / "frames").write_text("a file where the frames folder goes\n")
@@ -176,13 +178,14 @@ def test_installed_cli_reposes_every_input_kind_and_refuses_bad_input(tmp_path, 
     lines = [ln for ln in run.stdout.splitlines() if ln.startswith("RESULT ")]
     assert run.returncode == 0 and lines, run.stdout[-2000:] + run.stderr[-2000:]
     out = json.loads(lines[-1][len("RESULT "):])
-    for kind, stem in (("obj", "toy"), ("ply", "toy"), ("glb", "toy"), ("blend", "toy_scene")):
+    for kind, stem in (("obj", "toy"), ("obj_z_up", "toy_z_up"), ("ply", "toy"), ("glb", "toy"),
+                       ("blend", "toy_scene")):
         assert out[kind]["rc"] == 0, (kind, out[kind])
         assert f"{stem}_canor.blend" in out[kind]["written"] and any(n.endswith(".pc2") for n in out[kind]["written"])
     for kind, message in (("missing", "mesh file not found"), ("not_a_mesh", "no triangle mesh"),
                           ("wrong_blobs", "blobs"), ("corrupt_model", "corrupt.safetensors"),
                           ("glb_with_obj_poses", "exported from a rig of another mesh"),
-                          ("obj_y_up", "Up: Z")):
+                          ("obj_z_up_read_y_up", "--up")):
         assert out[kind]["rc"] == 1, (kind, out[kind])
         assert len(out[kind]["err"]) == 1 and out[kind]["err"][0].startswith("canor_repose: error:"), out[kind]
         assert message in out[kind]["err"][0], out[kind]
