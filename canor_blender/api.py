@@ -6,9 +6,9 @@ script and ``blender -c canor_repose`` give the same result. Errors meant for th
 
 A rig is a root empty placed like the mesh object, with one child empty per blob. An
 empty's transform relative to the root is the blob's pose in the rig's space: the mesh's object
-space turned by the rig's turn (``upright_turn``: the mesh's world orientation snapped to axes,
-so that a mesh whose object transform holds an axis conversion, as an OBJ import's does, is read
-upright; the identity for most meshes). An empty's scale is the blob's radii relative to their
+space turned by the rig's turn (``rig_turn``; ``upright_turn``: a quarter turn standing up a mesh
+whose object transform holds an axis conversion, as an OBJ import's does; the identity for most
+meshes). An empty's scale is the blob's radii relative to their
 geometric mean (the ellipsoid shown), so scaling an empty resizes that part.
 """
 
@@ -56,15 +56,16 @@ def mesh_arrays(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
 
 
 def upright_turn(world: Matrix) -> np.ndarray:
-    """The rig's turn for a mesh placed by ``world`` (its world matrix): the quarter turn U (3, 3)
+    """The upright turn for a mesh placed by ``world`` (its world matrix): the quarter turn U (3, 3)
     that takes the object's axis pointing most nearly up in the world to Z (the identity when
-    that is the object's own Z, as for most meshes). The rig reads the mesh as U · (object-space
-    vertices), upright as the models were trained. Blender's OBJ importer (and FBX files from
-    Y-up tools) leave the vertices as written and stand the object up by its transform: read in
-    object space, such a character lies on its back and every model fits it worse. Only the up
-    axis is read, so a mesh turned about Z for a shot is rigged as before; a signed axis
-    permutation, so that the root (the mesh's world matrix times Uᵀ) stays a plain location,
-    rotation and scale."""
+    that is the object's own Z, as for most meshes). ``rig_object`` reads the mesh as
+    U · (object-space vertices), upright as the models were trained, unless the model fits it
+    better as modelled (the identity: a mesh laid down by its transform for a shot). Blender's
+    OBJ importer (and FBX files from Y-up tools) leave the vertices as written and stand the
+    object up by its transform: read in object space, such a character lies on its back and
+    every model fits it worse. Only the up axis is read, so a mesh turned about Z for a shot is
+    rigged as before; a signed axis permutation, so that the root (the mesh's world matrix
+    times Uᵀ) stays a plain location, rotation and scale."""
     m = np.array(world.to_3x3(), np.float64)  # column j: the object's axis j in the world
     norms = np.linalg.norm(m, axis=0)
     if not (np.all(np.isfinite(m)) and norms.min() > 1e-12):
@@ -286,20 +287,30 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
                        f"rest shape, and the armature would deform the bake again; {fix} first")
     bpy.context.view_layer.update()  # the world matrices of objects a script just moved
     world = obj.matrix_world.copy()
-    turn = upright_turn(world)
-    verts = np.asarray(verts, np.float64) @ turn.T  # the rig's space
-    scores = None
+    # Upright in the world, and (where that turns it) as modelled, in its object space: the
+    # reading the model fits better is rigged (a mesh laid down by its transform for a shot).
+    turns = [upright_turn(world)]
+    if not np.array_equal(turns[0], np.eye(3)):
+        turns.append(np.eye(3))
+    if model == models.AUTO and not models.bundled_names():
+        raise RigError("no bundled model is installed to choose from; pick a checkpoint file")
+    best = None
     try:
-        if model == models.AUTO:
-            if not models.bundled_names():
-                raise RigError("no bundled model is installed to choose from; pick a checkpoint file")
-            scores = models.rank_models(verts, tris, seed=seed)
-            model = scores[0][0]
-        rigger = models.get_rigger(_model_path(model))
-        rig = rigger.rig((verts, tris), seed=seed)
-        fit = scores[0][1] if scores is not None else models.rest_fit(verts, tris, rigger, rig, seed=seed)
+        for turn in turns:
+            v = np.asarray(verts, np.float64) @ turn.T  # the rig's space
+            scores = models.rank_models(v, tris, seed=seed) if model == models.AUTO else None
+            name = scores[0][0] if scores is not None else model
+            rigger = models.get_rigger(_model_path(name))
+            rig = rigger.rig((v, tris), seed=seed)
+            fit = scores[0][1] if scores is not None else models.rest_fit(v, tris, rigger, rig, seed=seed)
+            if best is None or fit > best[-1]:
+                best = (turn, name, scores, rigger, rig, fit)
     except CanorError as exc:
         raise RigError(str(exc)) from None
+    turn, model, scores, rigger, rig, fit = best
+    if len(turns) > 1:
+        how = "upright, as it stands in the world" if turn is turns[0] else "as modelled, in its object space"
+        print(f"[canor] '{obj.name}': read {how} (the model fits it better so)")
     collection = collection or (obj.users_collection[0] if obj.users_collection else bpy.context.scene.collection)
 
     root = bpy.data.objects.new(f"{obj.name} CANOR rig", None)

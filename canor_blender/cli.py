@@ -208,7 +208,8 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
                                       export_uv=True, export_normals=True, ascii_format=False, **axes)
             else:
                 bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
-                                          export_apply=True, export_animations=False, export_skins=False)
+                                          export_apply=True, export_animations=False, export_skins=False,
+                                          export_current_frame=True)  # (else its frame 0)
         except RuntimeError as exc:
             raise api.RigError(f"cannot write {path} ({str(exc).strip()[:200]})") from None
         if not path.is_file():

@@ -355,8 +355,10 @@ def test_a_mesh_stood_up_by_its_transform_is_rigged_upright(scene, checkpoint, t
     assert np.allclose(world[:3, :3] @ to_y_up, np.eye(3), atol=1e-6)  # ... and stood up by the object
 
     rigs = [api.rig_object(o, checkpoint) for o in (upright, lying)]
-    assert np.allclose(api.rig_turn(rigs[0]), np.eye(3)) and np.allclose(api.rig_turn(rigs[1]), world[:3, :3], atol=1e-6)
-    assert rigs[0]["canor_fit"] == pytest.approx(rigs[1]["canor_fit"], abs=1e-3)
+    assert np.allclose(api.rig_turn(rigs[0]), np.eye(3))
+    assert np.allclose(api.rig_turn(rigs[1]), world[:3, :3], atol=1e-6)
+    rigs_fit = rigs[0]["canor_fit"]
+    assert rigs_fit == pytest.approx(rigs[1]["canor_fit"], abs=1e-3)
     bpy.context.view_layer.update()
     for a, b in zip(api.blobs_of(rigs[0]), api.blobs_of(rigs[1]), strict=True):
         assert np.allclose(a.matrix_world, b.matrix_world, atol=1e-4)
@@ -375,6 +377,17 @@ def test_a_mesh_stood_up_by_its_transform_is_rigged_upright(scene, checkpoint, t
     sc.frame_set(3)
     posed = [vertices(o, evaluated=True) @ np.asarray(o.matrix_world)[:3, :3].T for o in (upright, lying)]
     assert np.allclose(posed[0], posed[1], atol=1e-4) and np.abs(posed[0] - rest).max() > 1e-3
+
+    # The upright mesh laid down by its transform (for a shot): the model fits it better as
+    # modelled, so it is rigged in its object space, as before.
+    for root in rigs:
+        api.remove_rig(root)
+    upright.rotation_euler = (1.5708, 0.0, 0.0)
+    bpy.context.view_layer.update()
+    assert np.allclose(api.upright_turn(upright.matrix_world), world[:3, :3], atol=1e-4)  # a turn to try ...
+    root = api.rig_object(upright, checkpoint)
+    assert np.array_equal(api.rig_turn(root), np.eye(3))  # ... which fits worse than no turn
+    assert root["canor_fit"] == pytest.approx(rigs_fit, abs=1e-3)
 
 
 def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint, capfd):
@@ -712,8 +725,8 @@ def test_a_skinned_mesh_is_refused_by_rig_and_freed_of_its_armature_by_the_cli(c
     assert "toy: dropped its Armature modifier 'Armature' and armature parent 'skeleton'" in capsys.readouterr().out
     import trimesh
 
-    first = trimesh.load(out / "frames" / "toy_0001.ply", process=False)  # the rest pose: the mesh as it is
-    assert np.abs(np.asarray(first.vertices) - rest).max() < 1e-4
+    first = trimesh.load(out / "frames" / "toy_0001.ply", process=False)  # the rest pose: the mesh as it is,
+    assert np.abs(np.asarray(first.vertices) - (rest + (1.0, 2.0, 0.5))).max() < 1e-4  # where it stands (world)
     assert not [m for m in bpy.data.objects["toy"].modifiers if m.type == "ARMATURE"]
 
 

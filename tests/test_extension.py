@@ -7,6 +7,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("bpy")
@@ -135,8 +136,13 @@ run("corrupt_model", work / "toy.obj", model=work / "corrupt.safetensors")
 (work / "out_frames_taken" / "frames").mkdir(parents=True)
 (work / "out_frames_taken" / "frames" / "toy_0003.obj").write_text("mine\n")
 run("frames_taken", work / "toy.obj", extra=("--meshes", "obj"))
-run("obj_z_up", work / "toy_z_up.obj", extra=("--up", "z"))  # a Z-up OBJ, said so
-run("obj_z_up_read_y_up", work / "toy_z_up.obj")  # ... not said: read Y-up, it lies down, refused
+run("obj_z_up", work / "toy_z_up.obj", extra=("--up", "z", "--meshes", "obj"))  # a Z-up OBJ, said so
+# ... not said: read Y-up, it lies down in the world, and the model fits it better as modelled,
+# so it is rigged so (the rig's turn is the identity) and the poses fit it all the same.
+run("obj_z_up_read_y_up", work / "toy_z_up.obj", extra=("--meshes", "obj"))
+for name in ("obj_z_up", "obj_z_up_read_y_up"):  # the frames: in the axes the input was read with
+    out[name]["frame_1"] = trimesh.load(work / f"out_{name}" / "frames" / "toy_z_up_0001.obj",
+                                        process=False).vertices.tolist()
 out["frames_taken"]["kept"] = (work / "out_frames_taken" / "frames" / "toy_0003.obj").read_text()
 (work / "out_frames_blocked").mkdir()
 (work / "out_frames_blocked" / "frames").write_text("a file where the frames folder goes\n")
@@ -178,14 +184,22 @@ def test_installed_cli_reposes_every_input_kind_and_refuses_bad_input(tmp_path, 
     lines = [ln for ln in run.stdout.splitlines() if ln.startswith("RESULT ")]
     assert run.returncode == 0 and lines, run.stdout[-2000:] + run.stderr[-2000:]
     out = json.loads(lines[-1][len("RESULT "):])
-    for kind, stem in (("obj", "toy"), ("obj_z_up", "toy_z_up"), ("ply", "toy"), ("glb", "toy"),
-                       ("blend", "toy_scene")):
+    for kind, stem in (("obj", "toy"), ("obj_z_up", "toy_z_up"), ("obj_z_up_read_y_up", "toy_z_up"), ("ply", "toy"),
+                       ("glb", "toy"), ("blend", "toy_scene")):
         assert out[kind]["rc"] == 0, (kind, out[kind])
         assert f"{stem}_canor.blend" in out[kind]["written"] and any(n.endswith(".pc2") for n in out[kind]["written"])
+    # A Z-up OBJ's frames come back in its own axes, said (--up z) or not (read Y-up, rigged as
+    # modelled, written Y-up again): the rest frame lies on the input mesh.
+    from scipy.spatial import cKDTree
+
+    from training.toy import toy_rest
+
+    rest = cKDTree(toy_rest().vertices)
+    for kind in ("obj_z_up", "obj_z_up_read_y_up"):
+        assert rest.query(np.array(out[kind]["frame_1"]))[0].max() < 0.01, kind
     for kind, message in (("missing", "mesh file not found"), ("not_a_mesh", "no triangle mesh"),
                           ("wrong_blobs", "blobs"), ("corrupt_model", "corrupt.safetensors"),
-                          ("glb_with_obj_poses", "exported from a rig of another mesh"),
-                          ("obj_z_up_read_y_up", "--up")):
+                          ("glb_with_obj_poses", "exported from a rig of another mesh")):
         assert out[kind]["rc"] == 1, (kind, out[kind])
         assert len(out[kind]["err"]) == 1 and out[kind]["err"][0].startswith("canor_repose: error:"), out[kind]
         assert message in out[kind]["err"][0], out[kind]
