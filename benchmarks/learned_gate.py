@@ -101,7 +101,9 @@ def fit_trust(x: np.ndarray, change: np.ndarray, l2: float, steps: int = 300):
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("model", help="bundled model name (its card gives the test clips' scores)")
-    parser.add_argument("--val-clips", type=int, default=12, help="validation clips to fit the trust on")
+    parser.add_argument("--val-clips", type=int, default=12, help="clips to fit the trust on")
+    parser.add_argument("--fit-split", choices=("val", "train"), default="val",
+                        help="the split those clips are spread over (train: many motions; the model fitted them)")
     parser.add_argument("--l2", type=float, nargs="*", default=[1e-3, 1e-2])
     parser.add_argument("--max-targets", type=int, help="targets per clip (default: the card's)")
     parser.add_argument("--limit", type=int, help="first N test clips only")
@@ -110,13 +112,13 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     rigger = Rigger.load(args.model)
     tests, max_targets = card_test_clips(args.model, rigger, args.max_targets, args.limit)
-    val = run_test_sequences(rigger.metadata["train_config"], log=lambda *_: None, split="val")
+    val = run_test_sequences(rigger.metadata["train_config"], log=lambda *_: None, split=args.fit_split)
     val = [val[i] for i in np.linspace(0, len(val) - 1, min(args.val_clips, len(val))).round().astype(int)]
     xs, cs = [], []
     for seq in val:
         x, c = clip_rows(rigger, seq, max_targets)
         xs.append(x), cs.append(c)
-        print(f"[val] {seq.name}: {len(c)} rows, mean change {c.mean() * 1e4:+.2f}e-4", flush=True)
+        print(f"[{args.fit_split}] {seq.name}: {len(c)} rows, mean change {c.mean() * 1e4:+.2f}e-4", flush=True)
     x, c = np.concatenate(xs), np.concatenate(cs)
     card = json.loads((MODELS_DIR / f"{args.model}.json").read_text())["evaluation"]["sequences"]
     for l2 in args.l2:

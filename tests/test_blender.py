@@ -644,6 +644,38 @@ def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene, capsys):
     assert len(err) == 1 and "is made by the rig" in err[0] and "--object 'toy'" in err[0], err
 
 
+def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path):
+    """The batch command reads an OBJ with Blender's importer (Y-up unless --up z), the
+    objects of the file joined into one mesh named after it, or the one --object names."""
+    from scipy.spatial import cKDTree
+
+    from canor_blender import cli
+
+    m = toy_rest()
+    half = len(m.faces) // 2
+    v = np.asarray(m.vertices)
+    lines = [f"v {x:.6f} {z:.6f} {-y:.6f}" for x, y, z in v]  # written Y-up, as OBJ files are
+    for name, faces in (("body", m.faces[:half]), ("tail", m.faces[half:])):
+        lines += [f"o {name}"] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    (tmp_path / "two.obj").write_text("\n".join(lines) + "\n")
+    for up, name in (("y", None), ("z", None), (None, "tail")):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        obj = cli._load_mesh_object(tmp_path / "two.obj", name, up)
+        meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
+        bpy.context.view_layer.update()
+        world = np.array([(obj.matrix_world @ vert.co)[:] for vert in obj.data.vertices])
+        if name is None:
+            assert meshes == [obj] and obj.name == "two" and len(obj.data.polygons) == len(m.faces)
+            # read Y-up it stands as the toy does; read Z-up it lies on its back (x, z, -y)
+            expected = cKDTree(v if up == "y" else v[:, [0, 2, 1]] * [1, 1, -1])
+            assert expected.query(world)[0].max() < 1e-5 and cKDTree(world).query(expected.data)[0].max() < 1e-5
+        else:
+            assert obj.name == "tail" and len(obj.data.polygons) == len(m.faces) - half and len(meshes) == 2
+    (tmp_path / "words.obj").write_text("this is not a mesh\n")
+    with pytest.raises(api.RigError, match="holds no triangle mesh"):
+        cli._load_mesh_object(tmp_path / "words.obj", None)
+
+
 def test_cli_glb_frames_come_back_upright_through_blenders_importer(checkpoint, tmp_path, scene):
     """glTF is Y-up: a .glb frame imported with Blender's own importer lies where the baked
     frame is (it lay on its back when written in Blender's Z-up object space), named as the object."""

@@ -143,7 +143,7 @@ def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max
                         split: str = "test") -> list[EvalSequence]:
     """The test split of a real category folder (see ``training.data.split_mesh_sequences``):
     the meshes only, no training pools; with ``seen_test`` off only the held-out identities'
-    files are read. ``split`` "val": the validation clips instead (every file is read)."""
+    files are read. ``split`` "val" or "train": those clips instead (every file is read)."""
     from .data import split_mesh_sequences
     from .mesh_io import iter_category
     meshes = list(iter_category(data_dir, frame_step, max_frames, log=log,
@@ -178,10 +178,13 @@ def run_test_sequences(train_config: dict, log=print, limit: int | None = None,
                        split: str = "test") -> list[EvalSequence]:
     """The held-out test split of a training run, from its ``TrainConfig`` as a dict (what a
     checkpoint's metadata records under "train_config"); its first ``limit`` sequences.
-    ``split`` "val": its validation sequences, built the same way (to choose by, unlike test)."""
-    if split not in ("test", "val"):
-        raise ValueError(f"split must be 'test' or 'val'; got {split!r}")
+    ``split`` "val": its validation sequences, built the same way (to choose by, unlike test);
+    "train": its training sequences (real data only), for what is fitted after the model."""
+    if split not in ("test", "val", "train"):
+        raise ValueError(f"split must be 'test', 'val' or 'train'; got {split!r}")
     tc = train_config
+    if split == "train" and not tc.get("data_dir"):
+        raise ValueError("the train split is read from real data (a data_dir)")
     if tc.get("data_dir"):
         return mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
                                    tc.get("max_frames"), log=log, test_clips=tc.get("test_clips"),
