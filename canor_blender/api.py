@@ -294,23 +294,27 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
         turns.append(np.eye(3))
     if model == models.AUTO and not models.bundled_names():
         raise RigError("no bundled model is installed to choose from; pick a checkpoint file")
-    best = None
+
+    def reading(turn: np.ndarray, name: str) -> tuple:  # -> (turn, model, scores, rigger, rig, fit)
+        v = np.asarray(verts, np.float64) @ turn.T  # the rig's space
+        scores = models.rank_models(v, tris, seed=seed) if name == models.AUTO else None
+        name = scores[0][0] if scores is not None else name
+        rigger = models.get_rigger(_model_path(name))
+        rig = rigger.rig((v, tris), seed=seed)
+        fit = scores[0][1] if scores is not None else models.rest_fit(v, tris, rigger, rig, seed=seed)
+        return turn, name, scores, rigger, rig, fit
+
     try:
-        for turn in turns:
-            v = np.asarray(verts, np.float64) @ turn.T  # the rig's space
-            scores = models.rank_models(v, tris, seed=seed) if model == models.AUTO else None
-            name = scores[0][0] if scores is not None else model
-            rigger = models.get_rigger(_model_path(name))
-            rig = rigger.rig((v, tris), seed=seed)
-            fit = scores[0][1] if scores is not None else models.rest_fit(v, tris, rigger, rig, seed=seed)
-            if best is None or fit > best[-1]:
-                best = (turn, name, scores, rigger, rig, fit)
+        best = reading(turns[0], model)
+        if len(turns) > 1:
+            # As modelled, with the model the upright reading chose; Auto ranks every model
+            # again only where that fits better (half the time of two full rankings).
+            other = reading(turns[1], best[1])
+            if other[-1] > best[-1]:
+                best = reading(turns[1], model) if model == models.AUTO else other
     except CanorError as exc:
         raise RigError(str(exc)) from None
     turn, model, scores, rigger, rig, fit = best
-    if len(turns) > 1:
-        how = "upright, as it stands in the world" if turn is turns[0] else "as modelled, in its object space"
-        print(f"[canor] '{obj.name}': read {how} (the model fits it better so)")
     collection = collection or (obj.users_collection[0] if obj.users_collection else bpy.context.scene.collection)
 
     root = bpy.data.objects.new(f"{obj.name} CANOR rig", None)
@@ -326,6 +330,10 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     if scores is not None:
         root["canor_model_scores"] = json.dumps([[name, round(score, 4)] for name, score in scores])
     root["canor_fit"] = round(float(fit), 4)
+    if len(turns) > 1:  # where the two readings differ, which one was kept (the panel says it)
+        root["canor_reading"] = "upright" if turn is turns[0] else "as modelled"
+        print(f"[canor] '{obj.name}': rigged {root['canor_reading']} (its transform turns it; the model fits it "
+              "better so)")
 
     rest = rig.rest_pose()
     radii = rig.radii()

@@ -7,7 +7,7 @@ otherwise; anything else trimesh reads, its vertices as written) or a .blend, a 
 poses file (the JSON the add-on's "Export poses" writes); rigs the mesh, keyframes the blob
 empties from the poses, bakes, and writes a .blend with the animation and its cache, and
 optionally one mesh file per frame, written by Blender's exporters as *File > Export* writes the
-object (world space; UVs and normals kept; an OBJ frame Y-up and a PLY frame Z-up unless ``--up``
+object (world space; UVs, normals and materials kept; an OBJ frame Y-up and a PLY frame Z-up unless ``--up``
 says otherwise, a .glb Y-up). An input already rigged (e.g. this command's own output) has
 its rig replaced in the command's copy. Exit code 0 on success; 1 with a one-line reason on bad
 input, and then nothing is written: no .blend, cache or frame file is left behind, and one
@@ -97,10 +97,13 @@ def _imported_mesh(path: Path, name: str | None, up: str | None) -> bpy.types.Ob
     if name is not None:
         return _pick_mesh(path, name)
     if len(meshes) > 1:
+        # As Ctrl J right after File > Import joins them: into the object the importer left
+        # active (the vertex order, and so the rig and its poses, follow the join's target).
         view_layer = bpy.context.view_layer
+        target = view_layer.objects.active if view_layer.objects.active in meshes else meshes[0]
         for o in bpy.context.scene.objects:
             o.select_set(o in meshes)
-        view_layer.objects.active = meshes[0]
+        view_layer.objects.active = target
         bpy.ops.object.join()
     obj = bpy.context.view_layer.objects.active if len(meshes) > 1 else meshes[0]
     obj.name = obj.data.name = path.stem
@@ -179,7 +182,8 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
                        made: list[Path] | None = None, up: str | None = None) -> list[Path]:
     """The object at each frame (modifiers and caches applied), one file each
     (``frame_mesh_paths``), written by Blender's exporter as File > Export writes the object:
-    world space, its faces, UVs and normals kept; an .obj or .ply with the ``up`` axis ("y" or
+    world space, its faces, UVs, normals and materials kept (an .obj's in an .mtl beside it,
+    named as the frame); an .obj or .ply with the ``up`` axis ("y" or
     "z"; default Blender's: an .obj Y-up, a .ply Z-up), a .glb Y-up as glTF is. So an OBJ input
     comes back with its own axes, and every frame imports upright. A frame that decoded no
     surface (a neural remesh) is an empty file of its format. ``made``: each file is added to
@@ -201,8 +205,12 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
             if not len(ev.data.vertices):
                 _write_empty_frame(path, fmt, f"{obj.name}, frame {f}: no surface")
             elif fmt == "obj":
+                if obj.material_slots:  # its materials beside it, as the exporter names them
+                    if made is not None:
+                        made.append(path.with_suffix(".mtl"))
                 bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
-                                      export_animation=False, export_materials=False, **axes)
+                                      export_animation=False, export_materials=bool(obj.material_slots),
+                                      path_mode="RELATIVE", **axes)
             elif fmt == "ply":
                 bpy.ops.wm.ply_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
                                       export_uv=True, export_normals=True, ascii_format=False, **axes)
@@ -236,7 +244,10 @@ def _write_empty_frame(path: Path, fmt: str, note: str) -> None:
 
 
 def _refuse_taken_frames(name: str, frames: list[int], folder: Path, fmt: str) -> None:
-    taken = [p for p in frame_mesh_paths(name, frames, folder, fmt) if p.exists()]
+    paths = frame_mesh_paths(name, frames, folder, fmt)
+    if fmt == "obj":  # an OBJ frame's materials go beside it
+        paths += [p.with_suffix(".mtl") for p in paths]
+    taken = [p for p in paths if p.exists()]
     if taken:
         raise api.RigError(f"{taken[0]} exists ({len(taken)} of the frame files); pass --overwrite to replace them")
 

@@ -76,7 +76,8 @@ class CANOR_OT_rig(bpy.types.Operator):
         except Exception as exc:  # noqa: BLE001 - reported to the user, nothing was created
             return _fail(self, exc)
         picked = f" (Auto picked '{root.canor.model}': best rest fit)" if "canor_model_scores" in root else ""
-        done = f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs{picked}"
+        read = f", read {root['canor_reading']}" if "canor_reading" in root else ""  # its transform turns it
+        done = f"CANOR: rigged '{root.canor.source.name}' with {len(root.children)} blobs{picked}{read}"
         _report_done(self, done, [w for w in (models.poor_fit_warning(root.get("canor_fit", 1.0)),
                                               _left_out(others)) if w])
         return {"FINISHED"}

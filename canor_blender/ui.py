@@ -26,6 +26,8 @@ class CANOR_PT_main(bpy.types.Panel):
         fit = root.get("canor_fit")
         layout.label(text=f"Model: {root.canor.model}" + (f" (fit {fit:.2f})" if fit is not None else ""),
                      icon="ERROR" if fit is not None and fit < models.POOR_FIT else "NONE")
+        if "canor_reading" in root:  # its transform turns it: which reading the rig kept
+            layout.label(text=f"Read {root['canor_reading']}")
         scores = root.get("canor_model_scores")
         if scores:
             col = layout.column(align=True)

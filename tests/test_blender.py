@@ -359,6 +359,7 @@ def test_a_mesh_stood_up_by_its_transform_is_rigged_upright(scene, checkpoint, t
     assert np.allclose(api.rig_turn(rigs[1]), world[:3, :3], atol=1e-6)
     rigs_fit = rigs[0]["canor_fit"]
     assert rigs_fit == pytest.approx(rigs[1]["canor_fit"], abs=1e-3)
+    assert "canor_reading" not in rigs[0] and rigs[1]["canor_reading"] == "upright"  # (said where it was a choice)
     bpy.context.view_layer.update()
     for a, b in zip(api.blobs_of(rigs[0]), api.blobs_of(rigs[1]), strict=True):
         assert np.allclose(a.matrix_world, b.matrix_world, atol=1e-4)
@@ -386,7 +387,7 @@ def test_a_mesh_stood_up_by_its_transform_is_rigged_upright(scene, checkpoint, t
     bpy.context.view_layer.update()
     assert np.allclose(api.upright_turn(upright.matrix_world), world[:3, :3], atol=1e-4)  # a turn to try ...
     root = api.rig_object(upright, checkpoint)
-    assert np.array_equal(api.rig_turn(root), np.eye(3))  # ... which fits worse than no turn
+    assert np.array_equal(api.rig_turn(root), np.eye(3)) and root["canor_reading"] == "as modelled"  # ... no turn
     assert root["canor_fit"] == pytest.approx(rigs_fit, abs=1e-3)
 
 
@@ -658,6 +659,10 @@ def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path)
     for name, faces in (("body", m.faces[:half]), ("tail", m.faces[half:])):
         lines += [f"o {name}"] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
     (tmp_path / "two.obj").write_text("\n".join(lines) + "\n")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.obj_import(filepath=str(tmp_path / "two.obj"))  # as File > Import leaves it ...
+    active = bpy.context.view_layer.objects.active
+    first = np.array([vert.co[:] for vert in active.data.vertices])
     for up, name in (("y", None), ("z", None), (None, "tail")):
         bpy.ops.wm.read_homefile(use_empty=True)
         obj = cli._load_mesh_object(tmp_path / "two.obj", name, up)
@@ -666,6 +671,9 @@ def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path)
         world = np.array([(obj.matrix_world @ vert.co)[:] for vert in obj.data.vertices])
         if name is None:
             assert meshes == [obj] and obj.name == "two" and len(obj.data.polygons) == len(m.faces)
+            if up == "y":  # ... joined as Ctrl J joins it: into the active object, its vertices first
+                joined = np.array([vert.co[:] for vert in obj.data.vertices])
+                assert np.allclose(joined[:len(first)], first, atol=1e-6)
             # read Y-up it stands as the toy does; read Z-up it lies on its back (x, z, -y)
             expected = cKDTree(v if up == "y" else v[:, [0, 2, 1]] * [1, 1, -1])
             assert expected.query(world)[0].max() < 1e-5 and cKDTree(world).query(expected.data)[0].max() < 1e-5
@@ -674,6 +682,24 @@ def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path)
     (tmp_path / "words.obj").write_text("this is not a mesh\n")
     with pytest.raises(api.RigError, match="holds no triangle mesh"):
         cli._load_mesh_object(tmp_path / "words.obj", None)
+
+
+def test_cli_obj_frames_keep_the_materials_and_a_users_mtl_is_not_replaced(tmp_path, scene):
+    from canor_blender import cli
+
+    sc, obj = scene
+    obj.data.materials.append(bpy.data.materials.new("skin"))
+    made = []
+    written = cli.write_frame_meshes(sc, obj, [1], tmp_path / "frames", "obj", made=made)
+    assert [p.name for p in written] == ["toy_0001.obj"] and sorted(p.name for p in made) == ["toy_0001.mtl",
+                                                                                          "toy_0001.obj"]
+    assert "newmtl skin" in (tmp_path / "frames" / "toy_0001.mtl").read_text()
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.wm.obj_import(filepath=str(written[0]))
+    assert [s.material.name for s in bpy.context.view_layer.objects.active.material_slots] == ["skin"]
+    (tmp_path / "frames" / "toy_0001.obj").unlink()  # the .mtl alone is a user's file too
+    with pytest.raises(api.RigError, match="toy_0001.mtl exists"):
+        cli._refuse_taken_frames("toy", [1], tmp_path / "frames", "obj")
 
 
 def test_cli_glb_frames_come_back_upright_through_blenders_importer(checkpoint, tmp_path, scene):
