@@ -7,7 +7,7 @@ otherwise; anything else trimesh reads, its vertices as written) or a .blend, a 
 poses file (the JSON the add-on's "Export poses" writes); rigs the mesh, keyframes the blob
 empties from the poses, bakes, and writes a .blend with the animation and its cache, and
 optionally one mesh file per frame, written by Blender's exporters as *File > Export* writes the
-object (world space; UVs, normals and materials kept; an OBJ frame Y-up and a PLY frame Z-up unless ``--up``
+object (world space; UVs and materials kept; an OBJ frame Y-up and a PLY frame Z-up unless ``--up``
 says otherwise, a .glb Y-up). An input already rigged (e.g. this command's own output) has
 its rig replaced in the command's copy. Exit code 0 on success; 1 with a one-line reason on bad
 input, and then nothing is written: no .blend, cache or frame file is left behind, and one
@@ -182,8 +182,9 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
                        made: list[Path] | None = None, up: str | None = None) -> list[Path]:
     """The object at each frame (modifiers and caches applied), one file each
     (``frame_mesh_paths``), written by Blender's exporter as File > Export writes the object:
-    world space, its faces, UVs, normals and materials kept (an .obj's in an .mtl beside it,
-    named as the frame); an .obj or .ply with the ``up`` axis ("y" or
+    world space, its faces, UVs and materials kept (an .obj's in an .mtl beside it, named as the
+    frame); an .obj or .ply without normals, so that every frame has the mesh's vertices in its
+    order also for readers that split a vertex per normal (trimesh); with the ``up`` axis ("y" or
     "z"; default Blender's: an .obj Y-up, a .ply Z-up), a .glb Y-up as glTF is. So an OBJ input
     comes back with its own axes, and every frame imports upright. A frame that decoded no
     surface (a neural remesh) is an empty file of its format. ``made``: each file is added to
@@ -210,10 +211,10 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
                         made.append(path.with_suffix(".mtl"))
                 bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
                                       export_animation=False, export_materials=bool(obj.material_slots),
-                                      path_mode="RELATIVE", **axes)
+                                      export_normals=False, path_mode="RELATIVE", **axes)
             elif fmt == "ply":
                 bpy.ops.wm.ply_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
-                                      export_uv=True, export_normals=True, ascii_format=False, **axes)
+                                      export_uv=True, export_normals=False, ascii_format=False, **axes)
             else:
                 bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
                                           export_apply=True, export_animations=False, export_skins=False,

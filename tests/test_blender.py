@@ -626,6 +626,11 @@ def test_cli_command_reposes_a_mesh_file(checkpoint, tmp_path, scene, capsys):
     assert sorted(p.name for p in (out / "frames").iterdir()) == ["toy_0001.obj", "toy_0002.obj"]
     frames = cache.read_pc2(next(out.glob("*.pc2")))[0]
     assert frames.shape[:2] == (2, len(toy_rest().vertices)) and not np.allclose(frames[0], frames[1])
+    import trimesh
+
+    for f, baked in zip((1, 2), frames, strict=True):  # every frame file: the mesh's vertices, in order
+        written = trimesh.load(out / "frames" / f"toy_{f:04d}.obj", process=False).vertices
+        assert np.allclose(written, baked[:, [0, 2, 1]] * (1.0, 1.0, -1.0), atol=1e-5)  # (written Y-up)
     # Its own output, already rigged, re-posed again: the rig is replaced in the command's copy
     # (it was refused: "already has a CANOR rig"), the input .blend is left as it was.
     before = (out / "toy_canor.blend").read_bytes()
