@@ -81,6 +81,19 @@ def upright_turn(world: Matrix) -> np.ndarray:
     return np.eye(3) + K + K @ K
 
 
+def check_turn(turn) -> np.ndarray:
+    """A rig's turn as given (a poses file's "turn"): a 3 × 3 signed axis permutation, a
+    rotation; RigError otherwise. -> (3, 3) float64"""
+    try:
+        m = np.asarray(turn, np.float64)
+    except (TypeError, ValueError):
+        m = None
+    if (m is None or m.shape != (3, 3) or not np.all(np.isin(m, (-1.0, 0.0, 1.0)))
+            or not np.array_equal(np.abs(m).sum(0), np.ones(3)) or round(float(np.linalg.det(m))) != 1):
+        raise RigError(f"a rig's turn must be a 3 x 3 signed axis permutation (a rotation); got {turn!r}")
+    return m
+
+
 def rig_turn(root: bpy.types.Object) -> np.ndarray:
     """The rig's turn U (3, 3): rig space = U · the mesh's object space (``upright_turn``)."""
     return np.array(root.canor.rig_turn, np.float64).reshape(3, 3)
@@ -263,7 +276,7 @@ def _blob_color(k: int) -> tuple[float, float, float, float]:
 
 
 def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
-               collection: bpy.types.Collection | None = None) -> bpy.types.Object:
+               collection: bpy.types.Collection | None = None, turn: np.ndarray | None = None) -> bpy.types.Object:
     """Rig a mesh object: encode it and build the root and blob empties. The mesh's data is
     not touched; the object gets a Child Of constraint so it follows the root, and the root
     takes its place under its parent if it has one (``_take_parent``, which says where it cannot;
@@ -271,7 +284,9 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     ``"AUTO"``: the bundled model whose decoded rest pose reproduces the mesh best
     (``models.rank_models``; every score is kept on the root, ``root["canor_model_scores"]``).
     The rig's fit to the mesh is kept as ``root["canor_fit"]`` (``models.fit_score``; below
-    ``models.POOR_FIT`` no model reads the mesh, e.g. a flat plane). -> the root"""
+    ``models.POOR_FIT`` no model reads the mesh, e.g. a flat plane). ``turn``: the rig's turn
+    (``rig_turn``) to rig with, instead of choosing between the mesh upright and as modelled (the
+    batch command takes the turn of the rig its poses were exported from). -> the root"""
     from canor_core import CanorError
 
     verts, tris = mesh_arrays(obj)
@@ -289,8 +304,8 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     world = obj.matrix_world.copy()
     # Upright in the world, and (where that turns it) as modelled, in its object space: the
     # reading the model fits better is rigged (a mesh laid down by its transform for a shot).
-    turns = [upright_turn(world)]
-    if not np.array_equal(turns[0], np.eye(3)):
+    turns = [upright_turn(world)] if turn is None else [check_turn(turn)]
+    if not np.array_equal(turns[0], np.eye(3)) and turn is None:
         turns.append(np.eye(3))
     if model == models.AUTO and not models.bundled_names():
         raise RigError("no bundled model is installed to choose from; pick a checkpoint file")
@@ -306,12 +321,10 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
 
     try:
         best = reading(turns[0], model)
-        if len(turns) > 1:
-            # As modelled, with the model the upright reading chose; Auto ranks every model
-            # again only where that fits better (half the time of two full rankings).
-            other = reading(turns[1], best[1])
+        if len(turns) > 1:  # (Auto ranks every model both ways: a mesh read lying may pick a wrong one)
+            other = reading(turns[1], model)
             if other[-1] > best[-1]:
-                best = reading(turns[1], model) if model == models.AUTO else other
+                best = other
     except CanorError as exc:
         raise RigError(str(exc)) from None
     turn, model, scores, rigger, rig, fit = best
@@ -364,8 +377,8 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     follow.target = root
     # the root's own world matrix: the mesh's (turned) under the same parent, else without what
     # an object's location, rotation and scale cannot hold (shear)
-    placed = world if root.parent is not None else Matrix.LocRotScale(*world.decompose())
-    follow.inverse_matrix = (placed @ to_object).inverted_safe()
+    placed = world @ to_object if root.parent is not None else Matrix.LocRotScale(*(world @ to_object).decompose())
+    follow.inverse_matrix = placed.inverted_safe()
     return root
 
 
@@ -522,6 +535,7 @@ def export_poses(scene: bpy.types.Scene, root: bpy.types.Object, path: str | os.
     doc = {"format": POSES_FORMAT, "version": POSES_VERSION, "model": root.canor.model,
            "model_id": rig["model_id"], "n_blobs": len(blobs), "seed": rig.get("seed", 0),
            "rest": [list(b.canor.rest_location) for b in blobs],
+           "turn": rig_turn(root).astype(int).tolist(),  # rig space = turn · the mesh's object space
            "frames": [{"frame": f, "pose": pose.to_dict()} for f, pose in frame_poses(scene, root, frames)]}
     with cache.atomic_path(path) as tmp:
         Path(tmp).write_text(json.dumps(doc, indent=1))
@@ -561,6 +575,16 @@ def read_poses(path: str | os.PathLike, root: bpy.types.Object | None = None) ->
 # more than this share of the mesh's extent mean another mesh (re-rigging one mesh with its
 # model and seed moves them by rounding only).
 POSES_REST_TOLERANCE = 0.02
+
+
+def poses_turn(path: str | os.PathLike) -> np.ndarray:
+    """The turn of the rig a poses file was exported from (its "turn"; a file written before
+    rigs had one: the identity, as those rigs were). Read after ``read_poses`` has checked it."""
+    doc = json.loads(Path(path).read_text())
+    try:
+        return check_turn(doc.get("turn", np.eye(3).tolist()))
+    except RigError as exc:
+        raise RigError(f"{path}: {exc}") from None
 
 
 def check_poses_fit(path: str | os.PathLike, doc: dict, root: bpy.types.Object) -> None:

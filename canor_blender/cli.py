@@ -27,6 +27,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import bpy
+import numpy as np
 
 from . import api, models
 from .cache import safe_name
@@ -183,48 +184,75 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
     """The object at each frame (modifiers and caches applied), one file each
     (``frame_mesh_paths``), written by Blender's exporter as File > Export writes the object:
     world space, its faces, UVs and materials kept (an .obj's in an .mtl beside it, named as the
-    frame); an .obj or .ply without normals, so that every frame has the mesh's vertices in its
-    order also for readers that split a vertex per normal (trimesh); with the ``up`` axis ("y" or
+    frame); an .obj or .ply without normals (readers that split a vertex per normal, as trimesh
+    does, would read a different vertex count each frame; a .ply's vertices are still split at UV
+    seams, where a PLY holds one UV each, and its faces triangulated); with the ``up`` axis ("y" or
     "z"; default Blender's: an .obj Y-up, a .ply Z-up), a .glb Y-up as glTF is. So an OBJ input
-    comes back with its own axes, and every frame imports upright. A frame that decoded no
+    comes back with its own axes, and a frame of a mesh that stands upright imports upright. A frame that decoded no
     surface (a neural remesh) is an empty file of its format. ``made``: each file is added to
     it before it is written (so a job that fails on a frame knows what it had started).
-    -> the files written"""
+    The selection, the active object and the frame are put back afterwards. -> the files written"""
     folder.mkdir(parents=True, exist_ok=True)
     axes = AXES[up or DEFAULT_UP.get(fmt, "y")]
-    view_layer = bpy.context.view_layer
-    for o in view_layer.objects:
-        o.select_set(o == obj)
-    view_layer.objects.active = obj
     written = []
-    for f, path in zip(frames, frame_mesh_paths(obj.name, frames, folder, fmt), strict=True):
-        scene.frame_set(f)
-        if made is not None:
-            made.append(path)
-        ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    current = scene.frame_current
+    with api.kept_selection() as view_layer, _selectable(obj):
+        for o in view_layer.objects:
+            o.select_set(o == obj)
+        view_layer.objects.active = obj
+        if not obj.select_get():
+            raise api.RigError(f"cannot select '{obj.name}' to export its frames (is its collection excluded "
+                               "from the view layer?)")
         try:
-            if not len(ev.data.vertices):
-                _write_empty_frame(path, fmt, f"{obj.name}, frame {f}: no surface")
-            elif fmt == "obj":
-                if obj.material_slots:  # its materials beside it, as the exporter names them
-                    if made is not None:
+            for f, path in zip(frames, frame_mesh_paths(obj.name, frames, folder, fmt), strict=True):
+                scene.frame_set(f)
+                if made is not None:
+                    made.append(path)
+                    if fmt == "obj" and obj.material_slots:  # its materials beside it, named as the exporter does
                         made.append(path.with_suffix(".mtl"))
-                bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
-                                      export_animation=False, export_materials=bool(obj.material_slots),
-                                      export_normals=False, path_mode="RELATIVE", **axes)
-            elif fmt == "ply":
-                bpy.ops.wm.ply_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
-                                      export_uv=True, export_normals=False, ascii_format=False, **axes)
-            else:
-                bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
-                                          export_apply=True, export_animations=False, export_skins=False,
-                                          export_current_frame=True)  # (else its frame 0)
-        except RuntimeError as exc:
-            raise api.RigError(f"cannot write {path} ({str(exc).strip()[:200]})") from None
-        if not path.is_file():
-            raise api.RigError(f"cannot write {path} (Blender's {fmt} exporter wrote nothing)")
-        written.append(path)
+                _export_frame(obj, path, fmt, axes, f)
+                written.append(path)
+        finally:
+            scene.frame_set(current)
     return written
+
+
+@contextlib.contextmanager
+def _selectable(obj: bpy.types.Object) -> Iterator[None]:
+    """The object visible and selectable for an exporter while in the block (an animator may have
+    locked or hidden the mesh to click the empties over it), as it was afterwards."""
+    kept = obj.hide_select, obj.hide_get(), obj.hide_viewport
+    obj.hide_select = obj.hide_viewport = False
+    obj.hide_set(False)
+    try:
+        yield
+    finally:
+        obj.hide_select, obj.hide_viewport = kept[0], kept[2]
+        obj.hide_set(kept[1])
+
+
+def _export_frame(obj: bpy.types.Object, path: Path, fmt: str, axes: dict, frame: int) -> None:
+    """The selected ``obj`` at the current frame to ``path`` with Blender's exporter of ``fmt``."""
+    ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    try:
+        if not len(ev.data.vertices):
+            _write_empty_frame(path, fmt, f"{obj.name}, frame {frame}: no surface")
+        elif fmt == "obj":
+            bpy.ops.wm.obj_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
+                                  export_animation=False, export_materials=bool(obj.material_slots),
+                                  export_normals=False, path_mode="RELATIVE", **axes)
+        elif fmt == "ply":  # (triangles: trimesh reads no binary PLY of mixed faces)
+            bpy.ops.wm.ply_export(filepath=str(path), export_selected_objects=True, apply_modifiers=True,
+                                  export_uv=True, export_normals=False, export_triangulated_mesh=True,
+                                  ascii_format=False, **axes)
+        else:
+            bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
+                                      export_apply=True, export_animations=False, export_skins=False,
+                                      export_current_frame=True)  # (else its frame 0)
+    except RuntimeError as exc:
+        raise api.RigError(f"cannot write {path} ({str(exc).strip()[:200]})") from None
+    if not path.is_file() or (len(ev.data.vertices) and path.stat().st_size == 0):
+        raise api.RigError(f"cannot write {path} (Blender's {fmt} exporter wrote nothing)")
 
 
 def _write_empty_frame(path: Path, fmt: str, note: str) -> None:
@@ -232,7 +260,6 @@ def _write_empty_frame(path: Path, fmt: str, note: str) -> None:
     if fmt == "obj":
         path.write_text(f"# {note}\n")
         return
-    import numpy as np
     import trimesh
 
     empty = trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), process=False)
@@ -281,11 +308,10 @@ def repose(argv: list[str]) -> Path:
     _drop_rig(obj)  # first: a rig converted to an armature takes its armature along
     _drop_armature(obj)
     scene = bpy.context.scene
-    root = api.rig_object(obj, args.model, seed=args.seed)
+    root, poses = _rig_for_poses(obj, args)
     warning = models.poor_fit_warning(root.get("canor_fit", 1.0))
     if warning:
         print(f"[canor] {obj.name}: warning: {warning}")
-    poses = api.read_poses(args.poses, root)  # ... and one made for another model or mesh here
     frames = sorted(f for f, _ in poses)
     mode = "KEEP" if args.mode == "keep" else "REMESH"
     # The remesh object is named after the mesh (``api.remesh_name``), so the frame files can be
@@ -314,6 +340,26 @@ def repose(argv: list[str]) -> Path:
                 path.unlink(missing_ok=True)
     print(f"[canor] wrote {blend} and {cache}")
     return blend
+
+
+def _rig_for_poses(obj: bpy.types.Object, args) -> tuple[bpy.types.Object, list]:
+    """Rig the mesh in the space its poses were made in: with the turn of the rig they were
+    exported from, else (the file read with other axes than that rig's mesh, e.g. a Blender
+    mesh exported as a Y-up OBJ) upright or as read, whichever rig the poses fit; a poses file
+    made for another model or mesh is refused with the first reason. -> (root, poses)"""
+    turns = []
+    for turn in (api.poses_turn(args.poses), api.upright_turn(obj.matrix_world), np.eye(3)):
+        if not any(np.array_equal(turn, t) for t in turns):
+            turns.append(turn)
+    first = None
+    for turn in turns:
+        root = api.rig_object(obj, args.model, seed=args.seed, turn=turn)
+        try:
+            return root, api.read_poses(args.poses, root)
+        except api.RigError as exc:
+            first = first or exc
+            api.remove_rig(root)
+    raise first
 
 
 def _caches_of(blend: Path) -> list[Path]:

@@ -367,6 +367,14 @@ def test_a_mesh_stood_up_by_its_transform_is_rigged_upright(scene, checkpoint, t
         move_blob(root, 0, (0.0, 0.0, 0.15))
     api.export_poses(sc, rigs[0], tmp_path / "upright.json")
     api.read_poses(tmp_path / "upright.json", rigs[1])  # the upright mesh's poses fit the turned rig
+    api.export_poses(sc, rigs[1], tmp_path / "turned.json")  # a poses file records its rig's turn
+    assert np.array_equal(api.poses_turn(tmp_path / "turned.json"), api.rig_turn(rigs[1]))
+    assert np.array_equal(api.poses_turn(tmp_path / "upright.json"), np.eye(3))
+    doc = json.loads((tmp_path / "turned.json").read_text())
+    doc["turn"] = [[1, 0, 0], [0, 1, 0], [0, 0, -1]]  # a mirror, not a turn
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(api.RigError, match="signed axis permutation"):
+        api.poses_turn(tmp_path / "bad.json")
     caches = [cache.read_pc2(api.bake(sc, root))[0] for root in rigs]
     # In the mesh's own object space (not the rig's): the rest frame lies where its vertices do.
     assert np.abs(caches[1][0] - vertices(lying)).max() < 0.01 < np.abs(caches[1][0] - rest).max()
@@ -389,6 +397,18 @@ def test_a_mesh_stood_up_by_its_transform_is_rigged_upright(scene, checkpoint, t
     root = api.rig_object(upright, checkpoint)
     assert np.array_equal(api.rig_turn(root), np.eye(3)) and root["canor_reading"] == "as modelled"  # ... no turn
     assert root["canor_fit"] == pytest.approx(rigs_fit, abs=1e-3)
+
+    # A turned mesh that keeps its parent (sheared by it) stays where it stands when rigged.
+    node = bpy.data.objects.new("node", None)
+    sc.collection.objects.link(node)
+    node.scale, node.rotation_euler = (1.0, 3.0, 1.0), (0.0, 0.0, 0.5)
+    lying.parent = node
+    bpy.context.view_layer.update()
+    before = np.asarray(lying.matrix_world).copy()
+    root = api.rig_object(lying, checkpoint, turn=api.upright_turn(lying.matrix_world))
+    bpy.context.view_layer.update()
+    assert lying.parent == node and not np.array_equal(api.rig_turn(root), np.eye(3))
+    assert np.allclose(np.asarray(lying.matrix_world), before, atol=1e-5)
 
 
 def test_remove_rig_restores_the_mesh_bit_for_bit(scene, checkpoint, capfd):
@@ -690,6 +710,8 @@ def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path)
 
 
 def test_cli_obj_frames_keep_the_materials_and_a_users_mtl_is_not_replaced(tmp_path, scene):
+    import trimesh
+
     from canor_blender import cli
 
     sc, obj = scene
@@ -702,6 +724,21 @@ def test_cli_obj_frames_keep_the_materials_and_a_users_mtl_is_not_replaced(tmp_p
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.wm.obj_import(filepath=str(written[0]))
     assert [s.material.name for s in bpy.context.view_layer.objects.active.material_slots] == ["skin"]
+    # A mesh the animator locked and hid (to click the empties over it) is exported all the
+    # same, and left locked, hidden and unselected, the frame as it was.
+    bpy.ops.wm.read_homefile(use_empty=True)
+    locked = api.new_mesh_object(bpy.context.scene.collection, "locked", toy_rest().vertices, toy_rest().faces)
+    other = api.new_mesh_object(bpy.context.scene.collection, "other", toy_rest().vertices, toy_rest().faces)
+    bpy.context.view_layer.objects.active = other
+    other.select_set(True)
+    locked.hide_select = True
+    locked.hide_set(True)
+    bpy.context.scene.frame_set(5)
+    (path,) = cli.write_frame_meshes(bpy.context.scene, locked, [1], tmp_path / "locked", "ply")
+    assert len(trimesh.load(path, process=False).vertices) == len(toy_rest().vertices)
+    assert locked.hide_select and locked.hide_get() and not locked.select_get()
+    assert bpy.context.view_layer.objects.active == other and other.select_get()
+    assert bpy.context.scene.frame_current == 5
     (tmp_path / "frames" / "toy_0001.obj").unlink()  # the .mtl alone is a user's file too
     with pytest.raises(api.RigError, match="toy_0001.mtl exists"):
         cli._refuse_taken_frames("toy", [1], tmp_path / "frames", "obj")
