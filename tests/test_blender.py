@@ -401,8 +401,8 @@ def test_a_mesh_stood_up_by_its_transform_is_rigged_upright(scene, checkpoint, t
     # A turned mesh that keeps its parent (sheared by it) stays where it stands when rigged.
     node = bpy.data.objects.new("node", None)
     sc.collection.objects.link(node)
-    node.scale, node.rotation_euler = (1.0, 3.0, 1.0), (0.0, 0.0, 0.5)
-    lying.parent = node
+    node.scale = (1.0, 3.0, 1.0)
+    lying.parent, lying.rotation_euler = node, (1.5708, 0.0, 0.5)  # a turn under a non-uniform scale: shear
     bpy.context.view_layer.update()
     before = np.asarray(lying.matrix_world).copy()
     root = api.rig_object(lying, checkpoint, turn=api.upright_turn(lying.matrix_world))
