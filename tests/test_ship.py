@@ -139,8 +139,9 @@ def quadruped_demo(model: str, tmp_path, capsys) -> tuple[np.ndarray, np.ndarray
     assert demo.main(["--model", model, "--out", str(out), "--no-render"]) == 0
     said = capsys.readouterr().out
     assert all(edit in said for edit in ("left front leg raised 60°", "head turned 45°", "right hind leg swung back"))
-    rest, raised = (trimesh.load(out / "frames" / f"{model}_{f:04d}.obj", process=False).vertices
-                    for f in demo.KEYFRAMES[:2])
+    # OBJ frames are written Y-up, as OBJ files are (x, z, -y): read back in Blender's Z-up axes.
+    rest, raised = (np.asarray(trimesh.load(out / "frames" / f"{model}_{f:04d}.obj", process=False).vertices)
+                    [:, [0, 2, 1]] * (1.0, -1.0, 1.0) for f in demo.KEYFRAMES[:2])
     return rest, raised
 
 
