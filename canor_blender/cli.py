@@ -97,16 +97,17 @@ def _imported_mesh(path: Path, name: str | None, up: str | None) -> bpy.types.Ob
         raise api.RigError(f"{path} holds no triangle mesh")
     if name is not None:
         return _pick_mesh(path, name)
+    obj = meshes[0]
     if len(meshes) > 1:
         # As Ctrl J right after File > Import joins them: into the object the importer left
         # active (the vertex order, and so the rig and its poses, follow the join's target).
         view_layer = bpy.context.view_layer
-        target = view_layer.objects.active if view_layer.objects.active in meshes else meshes[0]
+        if view_layer.objects.active in meshes:
+            obj = view_layer.objects.active
         for o in bpy.context.scene.objects:
             o.select_set(o in meshes)
-        view_layer.objects.active = target
+        view_layer.objects.active = obj
         bpy.ops.object.join()
-    obj = bpy.context.view_layer.objects.active if len(meshes) > 1 else meshes[0]
     obj.name = obj.data.name = path.stem
     return obj
 
@@ -188,8 +189,8 @@ def write_frame_meshes(scene, obj: bpy.types.Object, frames: list[int], folder: 
     does, would read a different vertex count each frame; a .ply's vertices are still split at UV
     seams, where a PLY holds one UV each, and its faces triangulated); with the ``up`` axis ("y" or
     "z"; default Blender's: an .obj Y-up, a .ply Z-up), a .glb Y-up as glTF is. So an OBJ input
-    comes back with its own axes, and a frame of a mesh that stands upright imports upright. A frame that decoded no
-    surface (a neural remesh) is an empty file of its format. ``made``: each file is added to
+    comes back with its own axes, and a frame of a mesh that stands upright imports upright. A
+    frame that decoded no surface (a neural remesh) is an empty file of its format. ``made``: each file is added to
     it before it is written (so a job that fails on a frame knows what it had started).
     The selection, the active object and the frame are put back afterwards. -> the files written"""
     folder.mkdir(parents=True, exist_ok=True)
