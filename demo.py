@@ -183,7 +183,8 @@ def sample_mesh(model: str):
 
 def edit_blobs(root, api, kind: str = "generic", verts: np.ndarray | None = None,
                samples: np.ndarray | None = None) -> None:
-    """Keyframe three edits of the rest pose at KEYFRAMES (object space of the mesh): ``kind``
+    """Keyframe three edits of the rest pose at KEYFRAMES (in the rig's space, where the blobs
+    are: the mesh's object space, read upright, ``api.to_rig_space``): ``kind``
     "humanoid" (``humanoid_edits`` of the vertices ``verts``), "quadruped" (``quadruped_edits``
     of the surface ``samples``) or "generic". Humanoid and quadruped edits whose part holds no
     blob are left out; when none is left, the generic edits are made instead."""
@@ -289,6 +290,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", help="bundled model name or checkpoint path (default: the first bundled)")
     parser.add_argument("--mesh", help="mesh file to re-pose (default: the model's bundled sample)")
+    parser.add_argument("--up", choices=("y", "z"),
+                        help="the --mesh file's up axis, for .obj, .ply and .stl (default: Blender's for the "
+                             "format, Y for .obj, Z for .ply and .stl)")
+    parser.add_argument("--object", help="the mesh object to rig in a --mesh file of several (.blend, .glb, ...)")
     parser.add_argument("--out", default="out/demo")
     parser.add_argument("--no-render", action="store_true", help="skip the PNG strip")
     parser.add_argument("--edits", choices=("auto", "humanoid", "quadruped", "generic"), default="auto",
@@ -301,8 +306,6 @@ def main(argv=None) -> int:
         import bpy
     except ImportError:
         raise SystemExit("error: the demo runs Blender as a module: pip install -e '.[blender]'") from None
-    import trimesh
-
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import canor_blender
     from canor_blender import api
@@ -312,28 +315,36 @@ def main(argv=None) -> int:
     model = args.model or next(iter(bundled_models()), None)
     if model is None:
         raise SystemExit("error: no bundled model; train one (python -m training.ship NAME ...) or pass --model")
-    mesh, name = (trimesh.load(args.mesh, force="mesh", process=False), Path(args.mesh).stem) if args.mesh \
-        else sample_mesh(model)
-    out = Path(args.out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    if (args.up or args.object) and not args.mesh:
+        raise SystemExit("error: --up and --object are for a --mesh file")
     t0 = time.perf_counter()
-
     if not hasattr(bpy.types.Object, "canor"):  # (already registered when run from the tests)
         canor_blender.register()
     bpy.ops.wm.read_factory_settings(use_empty=True)
+    if args.mesh:  # read as the batch command reads it (Blender's importers, their axes)
+        try:
+            obj = canor_blender.cli.mesh_to_rig(Path(args.mesh), args.object, args.up)
+        except api.RigError as exc:
+            raise SystemExit(f"error: {exc}") from None
+        name = obj.name
+    else:
+        mesh, name = sample_mesh(model)
+        obj = api.new_mesh_object(bpy.context.scene.collection, name, mesh.vertices, mesh.faces)
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
     scene = bpy.context.scene
-    obj = api.new_mesh_object(scene.collection, name, mesh.vertices, mesh.faces)
     scene.frame_start, scene.frame_end = KEYFRAMES[0], KEYFRAMES[-1] + 8
     bpy.context.preferences.filepaths.save_version = 0  # no .blend1 backups in the output
     bpy.ops.wm.save_as_mainfile(filepath=str(out / f"{name}_canor.blend"))
     try:
         root = api.rig_object(obj, model)
-        print(f"[demo] rigged '{name}' ({len(mesh.vertices):,} vertices) with model {model}: "
+        vertices, faces = api.mesh_arrays(obj)
+        vertices = api.to_rig_space(root, vertices)  # where the blobs are (a turned mesh is read upright)
+        print(f"[demo] rigged '{name}' ({len(vertices):,} vertices) with model {model}: "
               f"{len(api.blobs_of(root))} blobs")
         kind = args.edits if args.edits != "auto" else AUTO_EDITS.get(model, "generic")
         try:
-            edit_blobs(root, api, kind, np.asarray(mesh.vertices),
-                       surface_samples((mesh.vertices, mesh.faces), 20000, seed=0))
+            edit_blobs(root, api, kind, vertices, surface_samples((vertices, faces), 20000, seed=0))
         except ValueError as exc:
             raise SystemExit(f"error: {exc}") from None
         api.export_poses(scene, root, out / "poses.json")

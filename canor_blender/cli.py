@@ -112,7 +112,12 @@ def _imported_mesh(path: Path, name: str | None, up: str | None) -> bpy.types.Ob
     return obj
 
 
-def _load_mesh_object(path: Path, name: str | None, up: str | None = None) -> bpy.types.Object:
+def load_mesh_object(path: Path, name: str | None = None, up: str | None = None) -> bpy.types.Object:
+    """The mesh of a file as the batch command reads it, in a new empty scene (the session's
+    data replaced): a .blend's mesh object (``name``, or its only one); a .glb/.gltf/.fbx or an
+    .obj/.ply/.stl through Blender's importer (``up``: the file's up axis, Blender's default for
+    its format if None); other formats trimesh reads as a new object. RigError for what is not
+    a readable mesh."""
     if not path.is_file():
         raise api.RigError(f"mesh file not found: {path}")
     suffix = path.suffix.lower()
@@ -292,6 +297,16 @@ def _save(blend: Path | None = None) -> None:
         raise api.RigError(f"cannot save {blend or bpy.data.filepath} ({str(exc).strip()[:200]})") from None
 
 
+def mesh_to_rig(path: Path, name: str | None = None, up: str | None = None) -> bpy.types.Object:
+    """The mesh of a file read as ``load_mesh_object`` reads it, ready to rig in this session's
+    copy: a CANOR rig it has is removed, and so is an armature deforming it (its rest shape is
+    rigged)."""
+    obj = load_mesh_object(path, name, up)
+    _drop_rig(obj)  # first: a rig converted to an armature takes its armature along
+    _drop_armature(obj)
+    return obj
+
+
 def repose(argv: list[str]) -> Path:
     """Run a batch job (raises ``api.RigError`` on bad input). -> the written .blend"""
     args = _parser().parse_args(argv)
@@ -305,9 +320,7 @@ def repose(argv: list[str]) -> Path:
     replaced = _caches_of(blend) if blend.is_file() else []
     if args.up is not None and mesh_path.suffix.lower() not in AXIS_IMPORTERS and args.meshes not in AXES_FRAMES:
         raise api.RigError("--up is for .obj, .ply and .stl files (the input, or the frames of --meshes obj or ply)")
-    obj = _load_mesh_object(mesh_path, args.object, args.up)
-    _drop_rig(obj)  # first: a rig converted to an armature takes its armature along
-    _drop_armature(obj)
+    obj = mesh_to_rig(mesh_path, args.object, args.up)
     scene = bpy.context.scene
     root, poses = _rig_for_poses(obj, args)
     warning = models.poor_fit_warning(root.get("canor_fit", 1.0))

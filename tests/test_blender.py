@@ -690,7 +690,7 @@ def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path)
     first = np.array([vert.co[:] for vert in active.data.vertices])
     for up, name in (("y", None), ("z", None), (None, "tail")):
         bpy.ops.wm.read_homefile(use_empty=True)
-        obj = cli._load_mesh_object(tmp_path / "two.obj", name, up)
+        obj = cli.load_mesh_object(tmp_path / "two.obj", name, up)
         meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
         bpy.context.view_layer.update()
         world = np.array([(obj.matrix_world @ vert.co)[:] for vert in obj.data.vertices])
@@ -706,7 +706,7 @@ def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path)
             assert obj.name == "tail" and len(obj.data.polygons) == len(m.faces) - half and len(meshes) == 2
     (tmp_path / "words.obj").write_text("this is not a mesh\n")
     with pytest.raises(api.RigError, match="holds no triangle mesh"):
-        cli._load_mesh_object(tmp_path / "words.obj", None)
+        cli.load_mesh_object(tmp_path / "words.obj", None)
 
 
 def test_cli_obj_frames_keep_the_materials_and_a_users_mtl_is_not_replaced(tmp_path, scene):

@@ -126,17 +126,25 @@ def test_demo_converts_to_an_armature_and_exports_it(shipped, tmp_path):
     assert (out / "toy_armature.glb").stat().st_size > 0
 
 
-def quadruped_demo(model: str, tmp_path, capsys) -> tuple[np.ndarray, np.ndarray]:
+def quadruped_demo(model: str, tmp_path, capsys, y_up_obj: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """``demo.py --model <model>`` with --edits auto: the quadruped edits must all find their
-    blobs. Returns the re-posed mesh's vertices at rest and with the front leg raised."""
+    blobs. ``y_up_obj``: the bundled sample is given as ``--mesh``, a Y-up OBJ file (as every
+    OBJ is), which Blender's importer stands up by its object transform. Returns the re-posed
+    mesh's vertices at rest and with the front leg raised, Z-up in the world."""
     pytest.importorskip("bpy")
     sys.path.insert(0, str(ROOT))
     import trimesh
 
     import demo
 
-    out = tmp_path / "demo"
-    assert demo.main(["--model", model, "--out", str(out), "--no-render"]) == 0
+    out, args = tmp_path / "demo", ["--model", model, "--out", str(tmp_path / "demo"), "--no-render"]
+    if y_up_obj:
+        sample, name = demo.sample_mesh(model)
+        obj = tmp_path / f"{name}.obj"
+        trimesh.Trimesh(np.asarray(sample.vertices)[:, [0, 2, 1]] * (1.0, 1.0, -1.0), sample.faces,
+                        process=False).export(obj)  # (x, y, z) -> (x, z, -y): Y-up
+        args += ["--mesh", str(obj)]
+    assert demo.main(args) == 0
     said = capsys.readouterr().out
     assert all(edit in said for edit in ("left front leg raised 60°", "head turned 45°", "right hind leg swung back"))
     # OBJ frames are written Y-up, as OBJ files are (x, z, -y): read back in Blender's Z-up axes.
@@ -161,8 +169,9 @@ def test_demo_makes_the_quadruped_edits_on_the_bundled_quadruped(tmp_path, capsy
 def test_demo_makes_the_quadruped_edits_on_the_bundled_animals_stag(tmp_path, capsys):
     """--edits auto picks the quadruped edits for the bundled animals model too: on its sample
     (the Stag, held out of training) each edit finds blobs of its own, and raising the front leg
-    moves a leg, not the body."""
-    rest, raised = quadruped_demo("animals", tmp_path, capsys)
+    moves a leg, not the body. The Stag is given as a Y-up OBJ file (``--mesh``): the demo reads
+    it as Blender's importer does, and rigs and edits it upright."""
+    rest, raised = quadruped_demo("animals", tmp_path, capsys, y_up_obj=True)
     moved = np.linalg.norm(raised - rest, axis=1) > 0.02 * np.ptp(rest, axis=0).max()
     assert 0.01 < moved.mean() < 0.25, moved.mean()
     assert rest[moved, 2].mean() < rest[:, 2].mean()  # below the body's middle: a leg
