@@ -709,6 +709,28 @@ def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path)
         cli.load_mesh_object(tmp_path / "words.obj", None)
 
 
+def test_cli_reads_an_stl_welded_by_blenders_importer(tmp_path):
+    """An STL stores a triangle soup (three corners per face): Blender's importer welds it into
+    the connected mesh it was, read Z-up unless --up y; a file that is not an STL is one error."""
+    from scipy.spatial import cKDTree
+
+    from canor_blender import cli
+
+    m = toy_rest()
+    (tmp_path / "toy.stl").write_bytes(m.export(file_type="stl"))
+    for up in (None, "y"):
+        obj = cli.load_mesh_object(tmp_path / "toy.stl", None, up)
+        bpy.context.view_layer.update()
+        world = np.array([(obj.matrix_world @ vert.co)[:] for vert in obj.data.vertices])
+        assert obj.name == "toy" and len(obj.data.polygons) == len(m.faces)
+        assert len(world) == len(m.vertices)  # welded: one vertex per position, not 3 per face
+        expected = np.asarray(m.vertices) if up is None else np.asarray(m.vertices)[:, [0, 2, 1]] * [1, -1, 1]
+        assert cKDTree(expected).query(world)[0].max() < 1e-5
+    (tmp_path / "empty.stl").write_bytes(b"")
+    with pytest.raises(api.RigError, match="cannot read"):
+        cli.load_mesh_object(tmp_path / "empty.stl", None)
+
+
 def test_cli_obj_frames_keep_the_materials_and_a_users_mtl_is_not_replaced(tmp_path, scene):
     import trimesh
 
