@@ -82,6 +82,18 @@ def test_splits_hold_out_identities_and_longest_clips():
     for bad in ({"test_clips": 0}, {"test_clips": -1}, {"test_clips": 1.5}, {"seen_test": "no"}):
         with pytest.raises(ValueError, match="test_clips|test_seen_clips"):
             split_mesh_sequences(seqs, ["B"], **bad)
+    # Every identity's longest clip is one motion (a clip set on one rig): "longest" keeps that
+    # motion out of training whole, "spread" lets the identities take turns over the motions.
+    same = [seq(f"{who}/{what}", n) for who in "CDEF" for what, n in (("death", 40), ("idle", 20), ("walk", 10))]
+    s = split_mesh_sequences(same, ["F"], seen_test=False)
+    assert [x.name for x in s["val"]] == ["C/death", "D/death", "E/death"]
+    assert not any("death" in x.name for x in s["train"])
+    s = split_mesh_sequences(same, ["F"], seen_test=False, val_clips="spread")
+    assert [x.name for x in s["val"]] == ["C/death", "D/idle", "E/walk"]
+    assert [x.name for x in s["train"]] == ["C/idle", "C/walk", "D/death", "D/walk", "E/death", "E/idle"]
+    assert [x.name for x in s["test"]] == ["F/death", "F/idle", "F/walk"]
+    with pytest.raises(ValueError, match="val_clips"):
+        split_mesh_sequences(same, ["F"], val_clips="random")
     only_b = [x for x in seqs if x.identity == "B"]  # what evaluation reads: the held-out files only
     assert [x.name for x in split_mesh_sequences(only_b, ["B"], 1, False, need_train=False)["test"]] == ["B/walk"]
     with pytest.raises(ValueError, match="no sequences left to train"):

@@ -422,12 +422,27 @@ def mesh_sequence_samples(seq, spec: SampleSpec, seed: int = 0) -> SequenceSampl
     return stack_frames(seq.name, frames, norm)
 
 
+VAL_CLIPS = ("longest", "spread")
+
+
+def _motion(seq) -> str:
+    """A clip's motion: its name after the identity ("Stag/Walk" -> "Walk")."""
+    return seq.name.split("/", 1)[-1]
+
+
 def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_clips: int | None = None,
-                         seen_test: bool = True, need_train: bool = True) -> dict[str, list]:
+                         seen_test: bool = True, need_train: bool = True,
+                         val_clips: str = "longest") -> dict[str, list]:
     """Hold out whole identities for test (their ``test_clips`` longest clips, or all; the
     rest of a held-out identity is used nowhere), and the longest clip of every other
     identity (unless ``seen_test`` is off, the paper's protocol of unseen identities only);
-    the next-longest clip of each remaining identity validates; the rest trains."""
+    one clip of each remaining identity validates; the rest trains. ``val_clips`` picks that
+    clip: "longest", the identity's (next-)longest; "spread", the identities take turns over
+    the motions (clip names after the "identity/"), so that no motion is kept out of training
+    whole. With "longest", the one motion that is every identity's longest (a clip set on one
+    rig, all the same length) validates everywhere and is never trained on."""
+    if val_clips not in VAL_CLIPS:
+        raise ValueError(f"val_clips must be one of {', '.join(VAL_CLIPS)}; got {val_clips!r}")
     by_identity: dict[str, list] = {}
     for s in sequences:
         by_identity.setdefault(s.identity, []).append(s)
@@ -441,6 +456,7 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
     if not seen_test and not test_identities:
         raise ValueError("seen_test off needs test identities, or the test split is empty")
     splits: dict[str, list] = {"train": [], "val": [], "test": []}
+    left: list[list] = []  # each training identity's clips, longest first, its test clip taken
     for identity, seqs in sorted(by_identity.items()):
         seqs = sorted(seqs, key=lambda s: (-s.n_frames, s.name))
         if identity in test_identities:
@@ -449,9 +465,16 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
         if seen_test:
             splits["test"].append(seqs[0])
             seqs = seqs[1:]
+        left.append(seqs)
+    motions = sorted({_motion(s) for seqs in left for s in seqs})
+    turn = 0
+    for seqs in left:
         if len(seqs) > 1:
-            splits["val"].append(seqs[0])
-            splits["train"] += seqs[1:]
+            want = motions[turn % len(motions)] if val_clips == "spread" else None
+            turn += 1
+            pick = next((s for s in seqs if _motion(s) == want), seqs[0])
+            splits["val"].append(pick)
+            splits["train"] += [s for s in seqs if s is not pick]
         else:
             splits["train"] += seqs
     if need_train and not splits["train"]:
@@ -461,7 +484,7 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
 
 def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str] = (), frame_step: int = 1,
                        max_frames: int | None = None, spec: SampleSpec | None = None,
-                       test_clips: int | None = None, seen_test: bool = True,
+                       test_clips: int | None = None, seen_test: bool = True, val_clips: str = "longest",
                        cache_dir: str | os.PathLike | None = "runs/cache", log: Callable[[str], None] = print,
                        tracks: int = 0, workers: int = 1) -> tuple[CategoryData, dict[str, list]]:
     """A category folder of real sequences, preprocessed (cached per sequence and settings)
@@ -476,7 +499,7 @@ def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str]
     meshes = list(iter_category(folder, frame_step, max_frames, log=log))
     if not meshes:
         raise ValueError(f"{folder}: no readable sequences")
-    mesh_splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test)
+    mesh_splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test, val_clips=val_clips)
     log(f"[data] {folder.name}: {len(meshes)} sequences of {len({m.identity for m in meshes})} identities ("
         + ", ".join(f"{k} {len(v)}" for k, v in mesh_splits.items()) + ")")
     def cache_path(seq) -> Path | None:

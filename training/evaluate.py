@@ -140,15 +140,17 @@ def procedural_identity_frames(category: str, n_identities: int, mesh_res: int =
 
 def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max_frames: int | None = None,
                         log=print, test_clips: int | None = None, seen_test: bool = True,
-                        split: str = "test") -> list[EvalSequence]:
-    """The test split of a real category folder (see ``training.data.split_mesh_sequences``):
-    the meshes only, no training pools; with ``seen_test`` off only the held-out identities'
-    files are read. ``split`` "val" or "train": those clips instead (every file is read)."""
+                        split: str = "test", val_clips: str = "longest") -> list[EvalSequence]:
+    """The test split of a real category folder (see ``training.data.split_mesh_sequences``,
+    which ``val_clips`` is passed to): the meshes only, no training pools; with ``seen_test``
+    off only the held-out identities' files are read. ``split`` "val" or "train": those clips
+    instead (every file is read)."""
     from .data import split_mesh_sequences
     from .mesh_io import iter_category
     meshes = list(iter_category(data_dir, frame_step, max_frames, log=log,
                                 identities=None if seen_test or split != "test" else set(test_identities)))
-    splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test, need_train=False)
+    splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test, need_train=False,
+                                  val_clips=val_clips)
     out = []
     for seq in splits[split]:
         skin = SkinParts(list(seq.label_names), seq.labels) if seq.labels is not None else None
@@ -188,7 +190,8 @@ def run_test_sequences(train_config: dict, log=print, limit: int | None = None,
     if tc.get("data_dir"):
         return mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
                                    tc.get("max_frames"), log=log, test_clips=tc.get("test_clips"),
-                                   seen_test=tc.get("test_seen_clips", True), split=split)[:limit]
+                                   seen_test=tc.get("test_seen_clips", True), split=split,
+                                   val_clips=tc.get("val_clips", "longest"))[:limit]
     return procedural_test_sequences(tc["category"], tc["n_identities"], tc.get("sequences_per_identity"),
                                      tc.get("max_frames"), limit=limit, split=split)
 

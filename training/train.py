@@ -49,6 +49,10 @@ class TrainConfig:
     frame_step: int = 1  # real data: keep every n-th frame of each clip
     test_clips: int | None = None  # real data: a held-out identity's longest clips tested (None: all)
     test_seen_clips: bool = True  # real data: every other identity's longest clip is also tested
+    # real data: the clip of each training identity that validates: "longest" (its longest
+    # after any test clip), or "spread" (the identities take turns over the motions, so no
+    # motion is held out of training whole; training.data.split_mesh_sequences)
+    val_clips: str = "longest"
     n_identities: int = 20  # identities generated; split 80/10/10 by identity
     # Procedural identities mixed into real data's training pairs (a deviation; None = off): the
     # train identities of this procedural category (of mix_identities generated) join data_dir's
@@ -340,6 +344,7 @@ def load_data(cfg: TrainConfig, log=print) -> CategoryData:
     if cfg.data_dir:
         data, _ = load_mesh_category(cfg.data_dir, cfg.test_identities, cfg.frame_step, cfg.max_frames,
                                      spec=spec, test_clips=cfg.test_clips, seen_test=cfg.test_seen_clips,
+                                     val_clips=cfg.val_clips,
                                      cache_dir=cfg.cache_dir, log=log, workers=cfg.data_workers,
                                      tracks=max(TRACK_POOL, cfg.skin_tracks) if cfg.skin_tracks else 0)
         if cfg.mix_category is not None:
