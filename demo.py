@@ -65,8 +65,8 @@ def humanoid_edits(loc: np.ndarray, verts: np.ndarray) -> list[Edit]:
     no blob is left out."""
     lo, hi = verts.min(0), verts.max(0)
     if hi[1] - lo[1] > hi[2] - lo[2]:
-        raise ValueError("humanoid edits need a character standing along Z (Blender's up); this mesh is taller "
-                         "along Y (a glTF read without Blender's Y-up conversion?): import it into Blender first")
+        raise ValueError("humanoid edits need a character standing along Z (Blender's up) where it is rigged; "
+                         "this mesh is taller along Y (lying down: stand it up, or give the file's --up)")
     h, cx = hi[2] - lo[2], float(np.median(verts[:, 0]))
     half_width = float(np.abs(verts[:, 0] - cx).max())
     z = (loc[:, 2] - lo[2]) / h  # height fraction
@@ -289,7 +289,8 @@ def save_png(pixels: np.ndarray, path: Path) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", help="bundled model name or checkpoint path (default: the first bundled)")
-    parser.add_argument("--mesh", help="mesh file to re-pose (default: the model's bundled sample)")
+    parser.add_argument("--mesh", help="mesh file to re-pose: .blend, .glb, .gltf, .fbx, .obj, .ply, .stl or what "
+                                       "trimesh reads (default: the model's bundled sample)")
     parser.add_argument("--up", choices=("y", "z"),
                         help="the --mesh file's up axis, for .obj, .ply and .stl (default: Blender's for the "
                              "format, Y for .obj, Z for .ply and .stl)")
@@ -317,6 +318,8 @@ def main(argv=None) -> int:
         raise SystemExit("error: no bundled model; train one (python -m training.ship NAME ...) or pass --model")
     if (args.up or args.object) and not args.mesh:
         raise SystemExit("error: --up and --object are for a --mesh file")
+    if args.up and Path(args.mesh).suffix.lower() not in canor_blender.cli.AXIS_IMPORTERS:
+        raise SystemExit("error: --up is for .obj, .ply and .stl files")
     t0 = time.perf_counter()
     if not hasattr(bpy.types.Object, "canor"):  # (already registered when run from the tests)
         canor_blender.register()
@@ -326,7 +329,7 @@ def main(argv=None) -> int:
             obj = canor_blender.cli.mesh_to_rig(Path(args.mesh), args.object, args.up)
         except api.RigError as exc:
             raise SystemExit(f"error: {exc}") from None
-        name = obj.name
+        name = Path(args.mesh).stem  # the output's name, as the batch command's (not the object's)
     else:
         mesh, name = sample_mesh(model)
         obj = api.new_mesh_object(bpy.context.scene.collection, name, mesh.vertices, mesh.faces)
@@ -340,7 +343,8 @@ def main(argv=None) -> int:
         root = api.rig_object(obj, model)
         vertices, faces = api.mesh_arrays(obj)
         vertices = api.to_rig_space(root, vertices)  # where the blobs are (a turned mesh is read upright)
-        print(f"[demo] rigged '{name}' ({len(vertices):,} vertices) with model {model}: "
+        reading = f", read {root['canor_reading']}" if "canor_reading" in root else ""
+        print(f"[demo] rigged '{name}' ({len(vertices):,} vertices) with model {model}{reading}: "
               f"{len(api.blobs_of(root))} blobs")
         kind = args.edits if args.edits != "auto" else AUTO_EDITS.get(model, "generic")
         try:

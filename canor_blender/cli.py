@@ -113,11 +113,11 @@ def _imported_mesh(path: Path, name: str | None, up: str | None) -> bpy.types.Ob
 
 
 def load_mesh_object(path: Path, name: str | None = None, up: str | None = None) -> bpy.types.Object:
-    """The mesh of a file as the batch command reads it, in a new empty scene (the session's
-    data replaced): a .blend's mesh object (``name``, or its only one); a .glb/.gltf/.fbx or an
-    .obj/.ply/.stl through Blender's importer (``up``: the file's up axis, Blender's default for
-    its format if None); other formats trimesh reads as a new object. RigError for what is not
-    a readable mesh."""
+    """The mesh of a file as the batch command reads it, the session's data replaced: a .blend
+    opened, and its mesh object (``name``, or its only one); a .glb/.gltf/.fbx or an .obj/.ply/.stl
+    through Blender's importer into an empty scene (``up``: the file's up axis, Blender's default
+    for its format if None); other formats trimesh reads as a new object (one mesh: ``name``
+    refused). RigError for what is not a readable mesh."""
     if not path.is_file():
         raise api.RigError(f"mesh file not found: {path}")
     suffix = path.suffix.lower()
@@ -138,6 +138,8 @@ def load_mesh_object(path: Path, name: str | None = None, up: str | None = None)
         return _pick_mesh(path, name)
     if suffix in AXIS_IMPORTERS:
         return _imported_mesh(path, name, up)
+    if name is not None:
+        raise api.RigError(f"{path.suffix} files hold one mesh: --object is for .blend, .glb, .gltf, .fbx and .obj")
     import trimesh
 
     try:

@@ -711,7 +711,8 @@ def test_cli_reads_an_obj_as_blenders_importer_does_its_objects_joined(tmp_path)
 
 def test_cli_reads_an_stl_welded_by_blenders_importer(tmp_path):
     """An STL stores a triangle soup (three corners per face): Blender's importer welds it into
-    the connected mesh it was, read Z-up unless --up y; a file that is not an STL is one error."""
+    the connected mesh it was, read Z-up unless --up y; a file that is not an STL is one error.
+    Formats trimesh reads (.off) hold one mesh: --object is refused for them."""
     from scipy.spatial import cKDTree
 
     from canor_blender import cli
@@ -729,6 +730,10 @@ def test_cli_reads_an_stl_welded_by_blenders_importer(tmp_path):
     (tmp_path / "empty.stl").write_bytes(b"")
     with pytest.raises(api.RigError, match="cannot read"):
         cli.load_mesh_object(tmp_path / "empty.stl", None)
+    (tmp_path / "toy.off").write_text(m.export(file_type="off"))  # read by trimesh: one mesh
+    assert len(cli.load_mesh_object(tmp_path / "toy.off").data.vertices) == len(m.vertices)
+    with pytest.raises(api.RigError, match="--object is for"):
+        cli.load_mesh_object(tmp_path / "toy.off", "Body")
 
 
 def test_cli_obj_frames_keep_the_materials_and_a_users_mtl_is_not_replaced(tmp_path, scene):

@@ -92,6 +92,10 @@ def test_splits_hold_out_identities_and_longest_clips():
     assert [x.name for x in s["val"]] == ["C/death", "D/idle", "E/walk"]
     assert [x.name for x in s["train"]] == ["C/idle", "C/walk", "D/death", "D/walk", "E/death", "E/idle"]
     assert [x.name for x in s["test"]] == ["F/death", "F/idle", "F/walk"]
+    # An identity that lacks the motion whose turn it is validates the one validated least.
+    gaps = [seq("C/death", 40), seq("C/idle", 20), seq("D/death", 40), seq("D/walk", 10), seq("F/death", 9)]
+    s = split_mesh_sequences(gaps, ["F"], seen_test=False, val_clips="spread")
+    assert [x.name for x in s["val"]] == ["C/death", "D/walk"] and "D/death" in [x.name for x in s["train"]]
     with pytest.raises(ValueError, match="val_clips"):
         split_mesh_sequences(same, ["F"], val_clips="random")
     only_b = [x for x in seqs if x.identity == "B"]  # what evaluation reads: the held-out files only

@@ -153,6 +153,23 @@ def quadruped_demo(model: str, tmp_path, capsys, y_up_obj: bool = False) -> tupl
     return rest, raised
 
 
+def test_demo_refuses_bad_mesh_options_in_one_line(tmp_path):
+    """--up and --object need a --mesh file (--up one of .obj, .ply, .stl); a file that is not a
+    mesh is one line too."""
+    pytest.importorskip("bpy")
+    sys.path.insert(0, str(ROOT))
+    import demo
+
+    (tmp_path / "words.obj").write_text("this is not a mesh\n")
+    for argv, said in ((["--up", "z"], "are for a --mesh file"), (["--object", "Body"], "are for a --mesh file"),
+                       (["--mesh", str(tmp_path / "x.glb"), "--up", "y"], "--up is for .obj, .ply and .stl"),
+                       (["--mesh", str(tmp_path / "words.obj")], "holds no triangle mesh"),
+                       (["--mesh", str(tmp_path / "missing.ply")], "mesh file not found")):
+        with pytest.raises(SystemExit, match=said):
+            demo.main(argv + ["--model", "quadruped", "--out", str(tmp_path / "demo"), "--no-render"])
+    assert not (tmp_path / "demo").exists()
+
+
 def test_demo_makes_the_quadruped_edits_on_the_bundled_quadruped(tmp_path, capsys):
     """--edits auto picks the quadruped edits for the bundled quadruped; each finds its blobs on
     the bundled sample and moves the part it names (the left front foot forward and up)."""

@@ -58,8 +58,9 @@ def test_resume_gives_the_same_next_loss(tmp_path, cache):
 
 def test_resume_refuses_a_different_run(tmp_path, cache):
     train(small(tmp_path, cache), stop_after=6, log=lambda *a: None)
-    with pytest.raises(ValueError, match="another config"):
-        train(small(tmp_path, cache, steps=20), log=lambda *a: None)
+    for other in ({"steps": 20}, {"n_identities": 7}):  # another schedule, other data
+        with pytest.raises(ValueError, match="another config"):
+            train(small(tmp_path, cache, **other), log=lambda *a: None)
 
 
 def test_a_finished_checkpoint_alone_is_returned_untrained_and_anything_else_is_kept(tmp_path, cache):
@@ -162,6 +163,15 @@ def test_skin_term_trains_and_is_logged(tmp_path, cache):
     # Tracks are points of one animated mesh: procedural sequences (meshed per frame) have none.
     with pytest.raises(ValueError, match="skin_tracks"):
         train(small(tmp_path / "b", cache, lambda_skin=1.0, skin_tracks=64), log=lambda *a: None)
+
+
+def test_a_bad_val_clips_is_refused_before_any_data_is_read(tmp_path, cache):
+    from canor_core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="val_clips must be one of longest, spread"):
+        load_data(small(tmp_path, cache, data_dir=str(tmp_path / "not_read"), val_clips="random"))
+    with pytest.raises(ConfigError, match="set data_dir"):
+        load_data(small(tmp_path, cache, val_clips="spread"))  # a procedural category
 
 
 @pytest.mark.skipif(not FOX.exists(), reason="shared data not present")

@@ -437,10 +437,11 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
     rest of a held-out identity is used nowhere), and the longest clip of every other
     identity (unless ``seen_test`` is off, the paper's protocol of unseen identities only);
     one clip of each remaining identity validates; the rest trains. ``val_clips`` picks that
-    clip: "longest", the identity's (next-)longest; "spread", the identities take turns over
-    the motions (clip names after the "identity/"), so that no motion is kept out of training
-    whole. With "longest", the one motion that is every identity's longest (a clip set on one
-    rig, all the same length) validates everywhere and is never trained on."""
+    clip: "longest", the identity's longest left; "spread", the identities take turns over the
+    motions (clip names after the "identity/"), each validating the motion validated least so
+    far, so that no motion is kept out of training whole while an identity that has it trains.
+    With "longest", a motion that is every identity's longest clip left (a clip set on one rig:
+    Death, with ``seen_test`` off) validates everywhere and is never trained on."""
     if val_clips not in VAL_CLIPS:
         raise ValueError(f"val_clips must be one of {', '.join(VAL_CLIPS)}; got {val_clips!r}")
     by_identity: dict[str, list] = {}
@@ -466,15 +467,20 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
             splits["test"].append(seqs[0])
             seqs = seqs[1:]
         left.append(seqs)
-    motions = sorted({_motion(s) for seqs in left for s in seqs})
+    motions = sorted({_motion(s) for seqs in left for s in seqs}) if val_clips == "spread" else []
+    validated = dict.fromkeys(motions, 0)  # "spread": how many identities each motion validates on
     turn = 0
     for seqs in left:
         if len(seqs) > 1:
-            want = motions[turn % len(motions)] if val_clips == "spread" else None
-            turn += 1
-            pick = next((s for s in seqs if _motion(s) == want), seqs[0])
-            splits["val"].append(pick)
-            splits["train"] += [s for s in seqs if s is not pick]
+            pick = 0
+            if val_clips == "spread":  # the motion validated least so far, the next in turn first
+                have = [_motion(s) for s in seqs]
+                pick = min(range(len(seqs)), key=lambda i: (validated[have[i]],
+                                                            (motions.index(have[i]) - turn) % len(motions)))
+                validated[have[pick]] += 1
+                turn += 1
+            splits["val"].append(seqs[pick])
+            splits["train"] += seqs[:pick] + seqs[pick + 1:]
         else:
             splits["train"] += seqs
     if need_train and not splits["train"]:

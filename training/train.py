@@ -32,7 +32,7 @@ from canor_core import PRESETS, CanorConfig, CanorModel, load_checkpoint, save_c
 from canor_core.blobs import Blobs
 from canor_core.errors import CanorError, ConfigError
 
-from .data import CategoryData, PairSampler, SampleSpec, load_mesh_category, load_procedural
+from .data import VAL_CLIPS, CategoryData, PairSampler, SampleSpec, load_mesh_category, load_procedural
 from .losses import canor_loss, turn_consistency_loss
 from .state import load_train_state, read_train_state, save_train_state
 
@@ -50,8 +50,8 @@ class TrainConfig:
     test_clips: int | None = None  # real data: a held-out identity's longest clips tested (None: all)
     test_seen_clips: bool = True  # real data: every other identity's longest clip is also tested
     # real data: the clip of each training identity that validates: "longest" (its longest
-    # after any test clip), or "spread" (the identities take turns over the motions, so no
-    # motion is held out of training whole; training.data.split_mesh_sequences)
+    # left after any test clip), or "spread" (the identities take turns over the motions, so
+    # no motion is kept out of training whole; training.data.split_mesh_sequences)
     val_clips: str = "longest"
     n_identities: int = 20  # identities generated; split 80/10/10 by identity
     # Procedural identities mixed into real data's training pairs (a deviation; None = off): the
@@ -338,6 +338,11 @@ def load_data(cfg: TrainConfig, log=print) -> CategoryData:
             raise ConfigError("mix_category mixes procedural identities into real data: set data_dir too")
         if not 0.0 < cfg.mix_share < 1.0:
             raise ConfigError(f"mix_share must be in (0, 1); got {cfg.mix_share!r}")
+    if cfg.val_clips not in VAL_CLIPS:
+        raise ConfigError(f"val_clips must be one of {', '.join(VAL_CLIPS)}; got {cfg.val_clips!r}")
+    if cfg.val_clips != "longest" and not cfg.data_dir:
+        raise ConfigError("val_clips picks the validation clips of real data: set data_dir (procedural "
+                          "categories validate on identities of their own)")
     if cfg.skin_tracks and (not cfg.lambda_skin or not cfg.data_dir or cfg.mix_category is not None):
         raise ConfigError("skin_tracks takes L_skin at points followed through one animated mesh: it needs "
                           "lambda_skin > 0 and real mesh sequences (data_dir, no mix_category)")
@@ -377,10 +382,19 @@ def turn_term(model: CanorModel, turned: Blobs, batch: dict[str, torch.Tensor], 
     return turn_consistency_loss(turned[chosen], teacher, turn, centre, model.cfg.init_radius)
 
 
+# The fields that choose a run's data and its split: a run is not resumed on other data.
+SPLIT_FIELDS = ("data_dir", "category", "n_identities", "test_identities", "test_clips", "test_seen_clips",
+                "val_clips", "frame_step", "max_frames")
+
+
 def _same_run(saved: CanorModel, meta: dict, cfg: TrainConfig, model_cfg: CanorConfig) -> bool:
     """Whether a checkpoint (its model and metadata) is of the run ``cfg`` describes: the same
-    number of steps (the schedule) and model config."""
-    return meta.get("train_config", {}).get("steps") == cfg.steps and saved.cfg == model_cfg
+    number of steps (the schedule), model config and data split (``SPLIT_FIELDS``; a field a
+    checkpoint predates reads as its default)."""
+    saved_cfg = meta.get("train_config", {})
+    defaults = TrainConfig()
+    same_data = all(saved_cfg.get(k, getattr(defaults, k)) == getattr(cfg, k) for k in SPLIT_FIELDS)
+    return saved_cfg.get("steps") == cfg.steps and saved.cfg == model_cfg and same_data
 
 
 def train(cfg: TrainConfig, stop_after: int | None = None, log=print) -> dict[str, Any]:
