@@ -289,6 +289,9 @@ def rig_object(obj: bpy.types.Object, model: str, seed: int = 0,
     batch command takes the turn of the rig its poses were exported from). -> the root"""
     from canor_core import CanorError
 
+    if not isinstance(model, str) or not model:
+        raise RigError(f"model must be a bundled model's name, a checkpoint file or {models.AUTO!r}; "
+                       f"got {model!r}")
     verts, tris = mesh_arrays(obj)
     if rig_of(obj) is not None:
         raise RigError(f"'{obj.name}' already has a CANOR rig; remove it first")

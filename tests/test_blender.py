@@ -581,6 +581,9 @@ def test_bad_selections_report_and_change_nothing(scene, checkpoint, tmp_path):
         bpy.ops.canor.rig(model=str(tmp_path / "nope.safetensors"))
     with pytest.raises(RuntimeError, match="no bundled model named"):
         bpy.ops.canor.rig(model="unicorn")
+    for no_model in (None, ""):  # from a script: one clear error, not an AttributeError
+        with pytest.raises(api.RigError, match="model must be a bundled model's name"):
+            api.rig_object(obj, no_model)
     sc.canor.model, sc.canor.checkpoint = "FILE", ""  # "Checkpoint file..." with none chosen
     with pytest.raises(RuntimeError, match="choose a checkpoint file"):
         bpy.ops.canor.rig()
