@@ -51,7 +51,10 @@ def test_built_zip_installs_enables_and_rigs(tmp_path, fitted):
     (zip_path,) = dist.glob("canor-0.1.0-*.zip")
 
     checkpoint = save_checkpoint(tmp_path / "toy.safetensors", fitted[0], {})
-    env = {**os.environ, "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
+    # As a user's Blender runs: no PYTHONPATH of the developer's (it would put a checkout's
+    # canor_core before the bundled wheel this test checks the add-on imports).
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+           "BLENDER_USER_RESOURCES": str(tmp_path / "blender_user")}
     run = subprocess.run([sys.executable, "-c", INSTALL, str(zip_path), str(checkpoint)], env=env,
                          capture_output=True, text=True, cwd=tmp_path, timeout=600)
     lines = [ln for ln in run.stdout.splitlines() if ln.startswith("RESULT ")]
