@@ -26,18 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core.inference import MODELS_DIR  # noqa: E402
-from training.evaluate import METHOD_NAMES, METHODS  # noqa: E402
-
-
-def keep_below_skinning(clips: dict) -> list[tuple[str, float, float]]:
-    """(clip, IoU below skinning, CD-L1 above skinning) of the clips where keep my mesh loses."""
-    worse = []
-    for name, row in clips.items():
-        keep, skin = row["keep_my_mesh"], row["blob_skinning"]
-        d_iou, d_cd = skin["iou"] - keep["iou"], keep["cd_l1"] - skin["cd_l1"]
-        if d_iou > 0 or d_cd > 0:
-            worse.append((name, d_iou, d_cd))
-    return worse
+from training.evaluate import METHOD_NAMES, METHODS, keep_below_skinning  # noqa: E402
 
 
 def parts_share(card: dict, pattern: str) -> tuple[float, int] | None:

@@ -1,5 +1,6 @@
 """The models that ship in canor_core/models: they load by name and their cards hold."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -122,3 +123,18 @@ def test_decoded_mesh_keeps_the_parts_thinner_than_a_coarse_cell():
     off = np.linalg.norm(fine.vertices - dense.vertices, axis=1)
     cell = 2 * rig.normalization.extent * rigger.cfg.half_extent / 64
     assert (off > 0).mean() < 1e-3 and off.max() < cell, (int((off > 0).sum()), off.max() / cell)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_bundled_model_card_is_what_its_files_write(name, tmp_path):
+    """The card is written by the command, from the weights, the JSON and its written part
+    (docs/cards/<name>.md): not edited by hand, not stale."""
+    import shutil
+
+    from training.ship import rewrite_card
+
+    for suffix in (".safetensors", ".json"):
+        shutil.copyfile(MODELS_DIR / f"{name}{suffix}", tmp_path / f"{name}{suffix}")
+    assert "test_split" in json.loads((tmp_path / f"{name}.json").read_text())  # no data to read
+    written = rewrite_card(tmp_path, name, log=lambda *a: None)
+    assert written.read_text() == (MODELS_DIR / f"{name}.md").read_text()

@@ -8,7 +8,15 @@ import trimesh
 from canor_core import Blobs, Rigger
 from canor_core.deform import blob_skinning
 from canor_core.inference import Normalization
-from training.evaluate import evaluate, evaluate_sequence, markdown_table, procedural_test_sequences
+from training.evaluate import (
+    evaluate,
+    evaluate_sequence,
+    keep_beats_baselines,
+    keep_below_skinning,
+    keep_line,
+    markdown_table,
+    procedural_test_sequences,
+)
 
 
 def blobs(x, r=None):
@@ -128,3 +136,21 @@ def test_a_runs_validation_split_is_built_like_its_test_split_from_other_identit
     assert len(val[0].frames) == 2 and val[0].frames[0].parts is not None
     with pytest.raises(ValueError, match="split"):
         run_test_sequences(tc, split="train")
+
+
+def test_keep_my_mesh_is_counted_against_both_baselines_clip_by_clip():
+    def row(source, skin, keep):
+        return {"source_unchanged": dict(zip(("iou", "cd_l1"), source, strict=True)),
+                "blob_skinning": dict(zip(("iou", "cd_l1"), skin, strict=True)),
+                "keep_my_mesh": dict(zip(("iou", "cd_l1"), keep, strict=True))}
+    clips = {"a": row((0.5, 0.1), (0.8, 0.02), (0.82, 0.019)),  # above both on both metrics
+             "b": row((0.5, 0.1), (0.8, 0.02), (0.79, 0.019)),  # below skinning on IoU
+             "c": row((0.5, 0.1), (0.8, 0.02), (0.80, 0.019)),  # a tie on IoU: not above, not below
+             "d": row((0.9, 0.1), (0.8, 0.02), (0.85, 0.010)),  # above skinning, below the source on IoU
+             "e": row((0.5, 0.1), (0.8, 0.02), (0.81, 0.021))}  # above skinning on CD-L1
+    assert keep_beats_baselines(clips) == ["a"]
+    assert [(n, round(di, 6), round(dc, 6)) for n, di, dc in keep_below_skinning(clips)] == [
+        ("b", 0.01, -0.001), ("e", -0.01, 0.001)]
+    line = keep_line({"sequences": clips})
+    assert "on 1 of 5 clips (20%)" in line and "on 2: b (-0.01000 IoU, -0.001000 CD-L1), e (+0.01000 IoU" in line
+    assert keep_line({"sequences": {"a": {"canor": {"iou": 0.5, "cd_l1": 0.1}}}}) == ""  # an older card: no bake

@@ -89,6 +89,45 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     assert main(args) == 0  # back to the card's settings (evaluated afresh) for later tests
 
 
+def test_card_only_writes_the_card_again_from_its_files_with_its_written_part(shipped, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    import training.ship as ship_module
+    from training.evaluate import keep_line
+
+    models = tmp_path / "models"
+    shutil.copytree(shipped, models)
+    monkeypatch.setattr(ship_module, "NOTES_DIR", tmp_path / "cards")  # no written part for toy
+    card, numbers = (models / "toy.md").read_text(), json.loads((models / "toy.json").read_text())
+    assert keep_line(numbers["evaluation"]) in card and "Keep my mesh, clip by clip" in card
+    (models / "toy.md").unlink()
+    assert main(["toy", "--card-only", "--models-dir", str(models)]) == 0
+    assert (models / "toy.md").read_text() == card  # measuring nothing, it writes what shipping wrote
+    # A JSON of a card shipped before it kept its split: the split is read again, the same card.
+    (models / "toy.json").write_text(json.dumps({k: v for k, v in numbers.items() if k != "test_split"}))
+    assert main(["toy", "--card-only", "--models-dir", str(models)]) == 0
+    assert (models / "toy.md").read_text() == card
+    assert json.loads((models / "toy.json").read_text()) == numbers  # and kept, so it is read once
+    # The written part goes under its heading at the end.
+    (tmp_path / "cards").mkdir()
+    (tmp_path / "cards" / "toy.md").write_text("Tried: nothing yet.\n\nNext lever: more steps.\n")
+    assert main(["toy", "--card-only", "--models-dir", str(models)]) == 0
+    assert (models / "toy.md").read_text() == (card + f"\n{ship_module.NOTES_HEADING}\n\n"
+                                               "Tried: nothing yet.\n\nNext lever: more steps.\n")
+    # Bad uses are one line each and write nothing.
+    written = (models / "toy.md").read_text()
+    other = dict(numbers, weights_sha256="0" * 64)
+    (models / "toy.json").write_text(json.dumps(other))
+    capsys.readouterr()
+    for args in (["toy", "--card-only", "--models-dir", str(models)],  # the JSON is of other weights
+                 ["nope", "--card-only", "--models-dir", str(models)],  # no such model
+                 ["toy", "--card-only", "--models-dir", str(models), "steps=3"]):  # a training option
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    assert (models / "toy.md").read_text() == written
+
+
 def test_demo_reposes_the_sample_into_an_animation(shipped, tmp_path):
     pytest.importorskip("bpy")
     sys.path.insert(0, str(ROOT))

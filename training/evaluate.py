@@ -347,6 +347,42 @@ def mean_rows(rows: dict[str, dict]) -> dict[str, dict[str, float]]:
                 if k != "targets"} for m in methods}
 
 
+def keep_below_skinning(clips: dict) -> list[tuple[str, float, float]]:
+    """(clip, IoU below blob skinning, CD-L1 above it) of the clips where keep my mesh loses to
+    blob skinning on either metric (issue 11: it should lose on none)."""
+    worse = []
+    for name, row in clips.items():
+        keep, skin = row["keep_my_mesh"], row["blob_skinning"]
+        d_iou, d_cd = skin["iou"] - keep["iou"], keep["cd_l1"] - skin["cd_l1"]
+        if d_iou > 0 or d_cd > 0:
+            worse.append((name, d_iou, d_cd))
+    return worse
+
+
+def keep_beats_baselines(clips: dict) -> list[str]:
+    """The clips on which keep my mesh beats both baselines (source unchanged and blob skinning):
+    a higher IoU and a lower CD-L1 than each."""
+    return [name for name, row in clips.items()
+            if all(row["keep_my_mesh"]["iou"] > row[b]["iou"] and row["keep_my_mesh"]["cd_l1"] < row[b]["cd_l1"]
+                   for b in ("source_unchanged", "blob_skinning"))]
+
+
+def keep_line(result: dict) -> str:
+    """The card's clip-by-clip account of keep my mesh (the add-on's bake) against the baselines;
+    empty for an evaluation without it."""
+    clips = result["sequences"]
+    if not clips or any("keep_my_mesh" not in r or "source_unchanged" not in r or "blob_skinning" not in r
+                        for r in clips.values()):
+        return ""
+    beats, worse = keep_beats_baselines(clips), keep_below_skinning(clips)
+    gaps = ", ".join(f"{name} ({-d_iou:+.5f} IoU, {d_cd:+.6f} CD-L1)"
+                     for name, d_iou, d_cd in sorted(worse, key=lambda w: (-w[1], -w[2])))
+    return (f"\n\nKeep my mesh, clip by clip: above both baselines (a higher IoU and a lower CD-L1 than source "
+            f"unchanged and than blob skinning) on {len(beats)} of {len(clips)} clips ({len(beats) / len(clips):.0%}); "
+            f"below blob skinning on IoU or above it on CD-L1 on {len(worse)}"
+            + (f": {gaps}." if worse else "."))
+
+
 def markdown_table(result: dict) -> str:
     """Rows: each sequence, then the mean; columns: each method's IoU / CD-L1 / CD-L2."""
     methods = [m for m in METHODS if m in result["mean"]]  # cards of older runs lack keep my mesh

@@ -14,7 +14,12 @@ measures blob sanity, and writes into ``--models-dir`` (default: ``canor_core/mo
 * ``<name>.sample.ply``: a test source mesh (of a wholly held-out identity when there is one),
   for demos (``demo.py``);
 * ``<name>.md``: the model card: command, config, data, training time and hardware, the
-  learning curve, the evaluation table next to the baselines, blob sanity.
+  learning curve, the evaluation table next to the baselines, blob sanity, and the card's
+  written part when ``docs/cards/<name>.md`` has one (what was tried, and the next lever).
+
+``--card-only`` writes the card again from the published files (the checkpoint's metadata and
+``<name>.json``) and the written part, measuring nothing: for a change of the written part or of
+the card's layout. (A JSON shipped before it kept the test split's size gets it, read once.)
 """
 
 from __future__ import annotations
@@ -42,6 +47,7 @@ from .evaluate import (
     EvalFrame,
     EvalSequence,
     evaluate,
+    keep_line,
     markdown_table,
     mean_rows,
     part_shares,
@@ -50,7 +56,11 @@ from .evaluate import (
     run_test_sequences,
 )
 from .geometry import nearest_parts
-from .train import TRAIN_PRESETS, TrainConfig, build_config, parse_overrides, train
+from .train import TRAIN_PRESETS, TrainConfig, build_config, parse_overrides, train, weights_digest
+
+# The cards' written parts: docs/cards/<name>.md, put into the card under NOTES_HEADING.
+NOTES_DIR = Path(__file__).resolve().parent.parent / "docs" / "cards"
+NOTES_HEADING = "## What was tried, and the next lever"
 
 
 def _apply(frames: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -269,7 +279,7 @@ def draws_line(protocol: dict) -> str:
 
 
 def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict], result: dict, sanity: dict,
-               train_minutes: float, hardware: str) -> None:
+               train_minutes: float, hardware: str, written: str | None = None) -> None:
     cfg = meta["train_config"]
     data = meta["data"]
     model_cfg = json.dumps(meta["model_config"])
@@ -325,6 +335,8 @@ It continues earlier runs (warm start, `init_from`; {steps} steps in all). They 
 {earlier}
 ```
 """
+    protocol_lines = (f"Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}"
+                      f"{draws_line(result['protocol'])}{keep_line(result)}")
     text = f"""# CANOR model card: `{name}`
 
 Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list).
@@ -349,7 +361,7 @@ Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list)
 
 {markdown_table(result)}
 
-Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}{draws_line(result['protocol'])}
+{protocol_lines}
 
 ## Blob sanity
 
@@ -357,7 +369,16 @@ Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}{dr
   max {op['max']:.3f}; {100 * op['share_used']:.0f}% neither off (< 0.05) nor saturated (> 0.95).
 {drift_line}
 """
+    if written and written.strip():
+        text += f"\n{NOTES_HEADING}\n\n{written.strip()}\n"
     path.write_text(text)
+
+
+def read_notes(notes_dir: Path | None, name: str) -> str | None:
+    """The card's written part (``<notes_dir>/<name>.md``, ``NOTES_DIR`` by default), or None
+    where there is none."""
+    path = (NOTES_DIR if notes_dir is None else notes_dir) / f"{name}.md"
+    return path.read_text() if path.is_file() else None
 
 
 def published_evaluation(models_dir: Path, name: str, weights_sha256: str, sequences: list[EvalSequence],
@@ -377,7 +398,7 @@ def published_evaluation(models_dir: Path, name: str, weights_sha256: str, seque
 
 
 def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_targets: int | None = 6,
-         resolution: int = 128, log=print, reuse_evaluation: bool = False) -> dict:
+         resolution: int = 128, log=print, reuse_evaluation: bool = False, notes_dir: Path | None = None) -> dict:
     """Train (or resume), evaluate, and publish ``name`` into ``models_dir``. -> the card's numbers
     ``reuse_evaluation``: keep the published card's evaluation when it measured the same
     weights on the same split (blob skinning, keep my mesh and blob sanity are measured again
@@ -426,14 +447,48 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     meta["model_config"] = rigger.cfg.to_dict()
     numbers = {"name": name, "command": command, "evaluation": result, "blob_sanity": sanity,
                "max_targets": max_targets, "resolution": resolution, "train_minutes": train_minutes,
-               "weights_sha256": summary["weights_sha256"]}
+               "weights_sha256": summary["weights_sha256"], "test_split": test_split}
     (models_dir / f"{name}.json").write_text(json.dumps(numbers, indent=1))
     trained_on = meta.get("hardware") or f"{hardware()} (read when shipping; the run did not record it)"
-    write_card(models_dir / f"{name}.md", name, command, meta, chain, result, sanity, train_minutes, trained_on)
+    write_card(models_dir / f"{name}.md", name, command, meta, chain, result, sanity, train_minutes, trained_on,
+               read_notes(notes_dir, name))
     size = (models_dir / f"{name}.safetensors").stat().st_size / 1e6
     log(f"[ship] {name}: {models_dir / name}.safetensors ({size:.1f} MB), .json, .md "
         f"in {(time.perf_counter() - t0) / 60:.1f} min")
     return numbers
+
+
+def rewrite_card(models_dir: Path, name: str, notes_dir: Path | None = None, log=print) -> Path:
+    """Write ``name``'s card again from its published files and its written part, measuring
+    nothing. -> the card's path. The card's JSON must be of the checkpoint beside it."""
+    ckpt, card_json = models_dir / f"{name}.safetensors", models_dir / f"{name}.json"
+    for path in (ckpt, card_json):
+        if not path.is_file():
+            raise CanorError(f"{path} does not exist: ship {name} first (python -m training.ship {name} ...)")
+    numbers = json.loads(card_json.read_text())
+    rigger = Rigger.load(ckpt)
+    if numbers.get("weights_sha256") != weights_digest(rigger.model):
+        raise CanorError(f"{card_json} was measured on other weights than {ckpt}: ship {name} again")
+    meta = dict(rigger.metadata)
+    test_split = numbers.get("test_split")
+    if test_split is None:  # a card shipped before the JSON kept its split: read the split once, keep it
+        sequences = run_test_sequences(meta["train_config"], log=log)
+        if [s.name for s in sequences] != list(numbers["evaluation"]["sequences"]):
+            raise CanorError(f"{card_json} was measured on another test split than its config reads now: "
+                             f"ship {name} again")
+        test_split = {"sequences": len(sequences), "frames": sum(len(s.frames) for s in sequences),
+                      "names": [s.name for s in sequences]}
+        card_json.write_text(json.dumps({**numbers, "test_split": test_split}, indent=1))
+    meta["data"] = {**meta["data"], "test": test_split}
+    meta["parameters"] = f"{rigger.model.num_parameters():,}"
+    meta["model_config"] = rigger.cfg.to_dict()
+    chain = training_chain(rigger.metadata, rigger.metadata.get("history", []))
+    trained_on = meta.get("hardware") or f"{hardware()} (read when shipping; the run did not record it)"
+    path = models_dir / f"{name}.md"
+    write_card(path, name, numbers["command"], meta, chain, numbers["evaluation"], numbers["blob_sanity"],
+               numbers["train_minutes"], trained_on, read_notes(notes_dir, name))
+    log(f"[ship] {name}: {path} written again from {ckpt.name} and {card_json.name} (nothing measured)")
+    return path
 
 
 def reevaluate(models_dir: Path, name: str, n_sequences: int = 2, log=print) -> tuple[dict, dict]:
@@ -480,8 +535,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reuse-evaluation", action="store_true",
                         help="keep the published evaluation if it measured these weights (blob skinning and keep "
                              "my mesh are measured again; rewrites the card)")
+    parser.add_argument("--card-only", action="store_true",
+                        help="write the published model's card again from its files and its written part "
+                             "(docs/cards/<name>.md), measuring nothing; takes no training options")
     parser.add_argument("overrides", nargs="*", help="key=value TrainConfig overrides")
     args = parser.parse_intermixed_args(argv)
+    if args.card_only:
+        if args.overrides or args.config or args.reuse_evaluation:
+            print("error: --card-only writes the published card again: it takes no training config, overrides "
+                  "or --reuse-evaluation", file=sys.stderr)
+            return 2
+        try:
+            rewrite_card(Path(args.models_dir), args.name)
+        except CanorError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     try:
         cfg = build_config(args.preset, args.config, parse_overrides(args.overrides))
     except (ValueError, TypeError, OSError) as exc:
