@@ -609,6 +609,9 @@ def check_poses_fit(path: str | os.PathLike, doc: dict, root: bpy.types.Object) 
             rest = np.asarray(rest, np.float64)
         except (TypeError, ValueError):
             rest = None
+        if rest is not None and rest.ndim == 2 and rest.shape[1] == 3 and len(rest) != len(blobs):
+            raise RigError(f"{path} has the rest centres of {len(rest)} blobs, rig '{root.name}' has {len(blobs)}: "
+                           "the poses were made for another rig")
         if rest is None or rest.shape != (len(blobs), 3):
             raise RigError(f"{path}: \"rest\" is not the rest centres of {len(blobs)} blobs, one [x, y, z] "
                            f"each, as rig '{root.name}' has")

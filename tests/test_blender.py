@@ -877,8 +877,11 @@ def test_poses_made_for_another_model_or_mesh_are_refused(checkpoint, tmp_path, 
     with pytest.raises(RuntimeError, match="another model"):
         bpy.ops.canor.import_poses(filepath=str(tmp_path / "other_model.json"))
     assert np.array_equal(placed(), before)
+    n = len(api.blobs_of(root))
+    one_less = json.loads(poses.read_text())["rest"][:-1]  # a poses file of a rig of one blob fewer
     for key, value, message in [("seed", 7, "seed 7"), ("rest", [[0.0, 0.0]], "not the rest centres"),
-                                ("rest", {"x": 1}, "not the rest centres"), ("rest", "abc", "not the rest centres")]:
+                                ("rest", {"x": 1}, "not the rest centres"), ("rest", "abc", "not the rest centres"),
+                                ("rest", one_less, f"rest centres of {n - 1} blobs, rig '{root.name}' has {n}:")]:
         (tmp_path / "bad.json").write_text(json.dumps(json.loads(poses.read_text()) | {key: value}))
         with pytest.raises(RuntimeError, match=message):
             bpy.ops.canor.import_poses(filepath=str(tmp_path / "bad.json"))

@@ -131,10 +131,15 @@ def test_bundled_model_card_is_what_its_files_write(name, tmp_path):
     (docs/cards/<name>.md): not edited by hand, not stale."""
     import shutil
 
-    from training.ship import rewrite_card
+    from training.ship import NOTES_DIR, notes_pin, rewrite_card
 
     for suffix in (".safetensors", ".json"):
         shutil.copyfile(MODELS_DIR / f"{name}{suffix}", tmp_path / f"{name}{suffix}")
     assert "test_split" in json.loads((tmp_path / f"{name}.json").read_text())  # no data to read
     written = rewrite_card(tmp_path, name, log=lambda *a: None)
     assert written.read_text() == (MODELS_DIR / f"{name}.md").read_text()
+    notes = NOTES_DIR / f"{name}.md"
+    if notes.exists():  # notes written for these weights: a model shipped again must have them read again
+        weights = json.loads((MODELS_DIR / f"{name}.json").read_text())["weights_sha256"]
+        pin = notes_pin(notes)
+        assert pin is not None and weights.startswith(pin), f"{notes} is pinned to {pin}, the model is {weights[:12]}"

@@ -13,7 +13,7 @@ from training.evaluate import (
     evaluate_sequence,
     keep_beats_baselines,
     keep_below_skinning,
-    keep_line,
+    keep_paragraph,
     markdown_table,
     procedural_test_sequences,
 )
@@ -151,6 +151,10 @@ def test_keep_my_mesh_is_counted_against_both_baselines_clip_by_clip():
     assert keep_beats_baselines(clips) == ["a"]
     assert [(n, round(di, 6), round(dc, 6)) for n, di, dc in keep_below_skinning(clips)] == [
         ("b", 0.01, -0.001), ("e", -0.01, 0.001)]
-    line = keep_line({"sequences": clips})
-    assert "on 1 of 5 clips (20%)" in line and "on 2: b (-0.01000 IoU, -0.001000 CD-L1), e (+0.01000 IoU" in line
-    assert keep_line({"sequences": {"a": {"canor": {"iou": 0.5, "cd_l1": 0.1}}}}) == ""  # an older card: no bake
+    line = keep_paragraph({"sequences": clips})
+    assert "on 1 of 5 clips (20%)" in line
+    assert ("on 2 (keep my mesh minus blob skinning): b (IoU -1.0e-02, CD-L1 -1.0e-03), "
+            "e (IoU +1.0e-02, CD-L1 +1.0e-03).") in line
+    tie = {"f": row((0.5, 0.1), (0.8, 0.02), (0.80, 0.021))}  # a tie on IoU, a loss on CD-L1
+    assert "f (IoU +0.0e+00, CD-L1 +1.0e-03)" in keep_paragraph({"sequences": tie})
+    assert keep_paragraph({"sequences": {"a": {"canor": {"iou": 0.5, "cd_l1": 0.1}}}}) == ""  # an older card

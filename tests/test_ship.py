@@ -15,12 +15,16 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def shipped(tmp_path_factory):
+    import training.ship as ship_module
+
     tmp = tmp_path_factory.mktemp("ship")
     models = tmp / "models"
     args = ["toy", "--preset", "test", "--models-dir", str(models), "--max-targets", "2", "--resolution", "32",
             f"out_dir={tmp / 'run'}", f"cache_dir={tmp / 'cache'}", "data_workers=1"]
-    assert main(args) == 0
-    return models
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ship_module, "NOTES_DIR", tmp / "cards")  # the toy's cards have no notes
+        assert main(args) == 0
+        yield models
 
 
 def test_ship_publishes_a_checkpoint_with_a_card_that_matches_its_weights(shipped):
@@ -89,17 +93,17 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     assert main(args) == 0  # back to the card's settings (evaluated afresh) for later tests
 
 
-def test_card_only_writes_the_card_again_from_its_files_with_its_written_part(shipped, tmp_path, monkeypatch, capsys):
+def test_card_only_writes_the_card_again_from_its_files_with_its_notes(shipped, tmp_path, monkeypatch, capsys):
     import shutil
 
     import training.ship as ship_module
-    from training.evaluate import keep_line
+    from training.evaluate import keep_paragraph
 
     models = tmp_path / "models"
     shutil.copytree(shipped, models)
-    monkeypatch.setattr(ship_module, "NOTES_DIR", tmp_path / "cards")  # no written part for toy
+    monkeypatch.setattr(ship_module, "NOTES_DIR", tmp_path / "cards")  # no notes for toy yet
     card, numbers = (models / "toy.md").read_text(), json.loads((models / "toy.json").read_text())
-    assert keep_line(numbers["evaluation"]) in card and "Keep my mesh, clip by clip" in card
+    assert keep_paragraph(numbers["evaluation"]) in card and "Keep my mesh, clip by clip" in card
     (models / "toy.md").unlink()
     assert main(["toy", "--card-only", "--models-dir", str(models)]) == 0
     assert (models / "toy.md").read_text() == card  # measuring nothing, it writes what shipping wrote
@@ -108,24 +112,41 @@ def test_card_only_writes_the_card_again_from_its_files_with_its_written_part(sh
     assert main(["toy", "--card-only", "--models-dir", str(models)]) == 0
     assert (models / "toy.md").read_text() == card
     assert json.loads((models / "toy.json").read_text()) == numbers  # and kept, so it is read once
-    # The written part goes under its heading at the end.
-    (tmp_path / "cards").mkdir()
-    (tmp_path / "cards" / "toy.md").write_text("Tried: nothing yet.\n\nNext lever: more steps.\n")
+    # Notes pinned to these weights go under their heading at the end, without the pin.
+    notes = tmp_path / "cards" / "toy.md"
+    notes.parent.mkdir()
+    notes.write_text(f"<!-- weights: {numbers['weights_sha256'][:12]} -->\nTried: nothing yet.\n\nNext: more steps.\n")
     assert main(["toy", "--card-only", "--models-dir", str(models)]) == 0
-    assert (models / "toy.md").read_text() == (card + f"\n{ship_module.NOTES_HEADING}\n\n"
-                                               "Tried: nothing yet.\n\nNext lever: more steps.\n")
+    with_notes = card + f"\n{ship_module.NOTES_HEADING}\n\nTried: nothing yet.\n\nNext: more steps.\n"
+    assert (models / "toy.md").read_text() == with_notes
+    # Notes pinned to other weights (or to none) are left out, and the log says so.
+    for first in ("<!-- weights: 0123456789ab -->", "Tried: nothing yet."):
+        notes.write_text(f"{first}\nTried: nothing yet.\n")
+        capsys.readouterr()
+        assert main(["toy", "--card-only", "--models-dir", str(models)]) == 0
+        assert (models / "toy.md").read_text() == card and "notes" in capsys.readouterr().out
     # Bad uses are one line each and write nothing.
     written = (models / "toy.md").read_text()
-    other = dict(numbers, weights_sha256="0" * 64)
-    (models / "toy.json").write_text(json.dumps(other))
-    capsys.readouterr()
-    for args in (["toy", "--card-only", "--models-dir", str(models)],  # the JSON is of other weights
-                 ["nope", "--card-only", "--models-dir", str(models)],  # no such model
-                 ["toy", "--card-only", "--models-dir", str(models), "steps=3"]):  # a training option
-        assert main(args) == 2
+    other_split = dict(numbers, evaluation={**numbers["evaluation"], "sequences": {"a/b": {}}})
+    other_split.pop("test_split")
+    bad_jsons = [dict(numbers, weights_sha256="0" * 64),  # measured on other weights
+                 {k: v for k, v in numbers.items() if k != "blob_sanity"},  # an older card's JSON
+                 other_split, "{not json"]
+    for bad in bad_jsons:
+        (models / "toy.json").write_text(bad if isinstance(bad, str) else json.dumps(bad))
+        assert main(["toy", "--card-only", "--models-dir", str(models)]) == 2, bad
         err = capsys.readouterr().err
         assert err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err, err
+    (models / "toy.json").write_text(json.dumps(numbers))
+    for extra in (["steps=3"], ["--preset", "test"], ["--max-targets", "2"], ["--resolution", "32"],
+                  ["--reuse-evaluation"]):
+        assert main(["toy", "--card-only", "--models-dir", str(models), *extra]) == 2, extra
+        err = capsys.readouterr().err
+        assert err.startswith("error: --card-only") and extra[0] in err and err.count("\n") == 1, err
+    assert main(["nope", "--card-only", "--models-dir", str(models)]) == 2  # no such model
+    assert "does not exist" in capsys.readouterr().err
     assert (models / "toy.md").read_text() == written
+    assert json.loads((models / "toy.json").read_text()) == numbers
 
 
 def test_demo_reposes_the_sample_into_an_animation(shipped, tmp_path):

@@ -367,20 +367,20 @@ def keep_beats_baselines(clips: dict) -> list[str]:
                    for b in ("source_unchanged", "blob_skinning"))]
 
 
-def keep_line(result: dict) -> str:
+def keep_paragraph(result: dict) -> str:
     """The card's clip-by-clip account of keep my mesh (the add-on's bake) against the baselines;
-    empty for an evaluation without it."""
+    empty for an evaluation without them."""
     clips = result["sequences"]
-    if not clips or any("keep_my_mesh" not in r or "source_unchanged" not in r or "blob_skinning" not in r
-                        for r in clips.values()):
+    if not clips or any(m not in r for r in clips.values() for m in ("keep_my_mesh", "source_unchanged",
+                                                                      "blob_skinning")):
         return ""
     beats, worse = keep_beats_baselines(clips), keep_below_skinning(clips)
-    gaps = ", ".join(f"{name} ({-d_iou:+.5f} IoU, {d_cd:+.6f} CD-L1)"
+    gaps = ", ".join(f"{name} (IoU {0.0 - d_iou:+.1e}, CD-L1 {d_cd + 0.0:+.1e})"
                      for name, d_iou, d_cd in sorted(worse, key=lambda w: (-w[1], -w[2])))
-    return (f"\n\nKeep my mesh, clip by clip: above both baselines (a higher IoU and a lower CD-L1 than source "
+    return (f"Keep my mesh, clip by clip: above both baselines (a higher IoU and a lower CD-L1 than source "
             f"unchanged and than blob skinning) on {len(beats)} of {len(clips)} clips ({len(beats) / len(clips):.0%}); "
             f"below blob skinning on IoU or above it on CD-L1 on {len(worse)}"
-            + (f": {gaps}." if worse else "."))
+            + (f" (keep my mesh minus blob skinning): {gaps}." if worse else "."))
 
 
 def markdown_table(result: dict) -> str:

@@ -14,12 +14,13 @@ measures blob sanity, and writes into ``--models-dir`` (default: ``canor_core/mo
 * ``<name>.sample.ply``: a test source mesh (of a wholly held-out identity when there is one),
   for demos (``demo.py``);
 * ``<name>.md``: the model card: command, config, data, training time and hardware, the
-  learning curve, the evaluation table next to the baselines, blob sanity, and the card's
-  written part when ``docs/cards/<name>.md`` has one (what was tried, and the next lever).
+  learning curve, the evaluation table next to the baselines, blob sanity, and the card's notes
+  (written by hand: ``docs/cards/<name>.md``, pinned to the weights they were written for by a
+  first line ``<!-- weights: <sha256 prefix> -->``; notes pinned to other weights are left out).
 
 ``--card-only`` writes the card again from the published files (the checkpoint's metadata and
-``<name>.json``) and the written part, measuring nothing: for a change of the written part or of
-the card's layout. (A JSON shipped before it kept the test split's size gets it, read once.)
+``<name>.json``) and the notes, measuring nothing: for a change of the notes or of the card's
+layout. (A JSON shipped before it kept the test split's names and frame count gets them, read once.)
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import shlex
 import shutil
 import sys
@@ -47,7 +49,7 @@ from .evaluate import (
     EvalFrame,
     EvalSequence,
     evaluate,
-    keep_line,
+    keep_paragraph,
     markdown_table,
     mean_rows,
     part_shares,
@@ -56,11 +58,13 @@ from .evaluate import (
     run_test_sequences,
 )
 from .geometry import nearest_parts
-from .train import TRAIN_PRESETS, TrainConfig, build_config, parse_overrides, train, weights_digest
+from .train import TRAIN_PRESETS, TrainConfig, build_config, parse_overrides, run_history, train, weights_digest
 
-# The cards' written parts: docs/cards/<name>.md, put into the card under NOTES_HEADING.
+# The cards' notes, written by hand: docs/cards/<name>.md, put at the end of the card under
+# NOTES_HEADING when their first line pins the card's weights (NOTES_PIN).
 NOTES_DIR = Path(__file__).resolve().parent.parent / "docs" / "cards"
-NOTES_HEADING = "## What was tried, and the next lever"
+NOTES_HEADING = "## Notes (written by hand: the bars, what was tried, the next lever)"
+NOTES_PIN = re.compile(r"<!-- weights: ([0-9a-f]{12,64}) -->")
 
 
 def _apply(frames: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -279,7 +283,7 @@ def draws_line(protocol: dict) -> str:
 
 
 def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict], result: dict, sanity: dict,
-               train_minutes: float, hardware: str, written: str | None = None) -> None:
+               train_minutes: float, hardware: str, notes: str | None = None) -> None:
     cfg = meta["train_config"]
     data = meta["data"]
     model_cfg = json.dumps(meta["model_config"])
@@ -324,10 +328,11 @@ def write_card(path: Path, name: str, command: str, meta: dict, chain: list[dict
     warm = ""
     if len(chain) > 1:
         steps = " + ".join(str(r["train_config"]["steps"]) for r in chain)
-        notes = [f"run {i}: {r['train_config']['steps']} steps"
-                 + (f", weights {r['weights_sha256'][:12]}" if r.get("weights_sha256") else "")
-                 for i, r in enumerate(chain[:-1], 1)]
-        earlier = "\n".join(train_command(r["train_config"], note) for r, note in zip(chain[:-1], notes, strict=True))
+        labels = [f"run {i}: {r['train_config']['steps']} steps"
+                  + (f", weights {r['weights_sha256'][:12]}" if r.get("weights_sha256") else "")
+                  for i, r in enumerate(chain[:-1], 1)]
+        earlier = "\n".join(train_command(r["train_config"], label)
+                            for r, label in zip(chain[:-1], labels, strict=True))
         warm = f"""
 It continues earlier runs (warm start, `init_from`; {steps} steps in all). They were made by:
 
@@ -336,7 +341,10 @@ It continues earlier runs (warm start, `init_from`; {steps} steps in all). They 
 ```
 """
     protocol_lines = (f"Protocol: {json.dumps(result['protocol'])}.{support_line(result['protocol'])}"
-                      f"{draws_line(result['protocol'])}{keep_line(result)}")
+                      f"{draws_line(result['protocol'])}")
+    keep = keep_paragraph(result)
+    if keep:
+        protocol_lines += f"\n\n{keep}"
     text = f"""# CANOR model card: `{name}`
 
 Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list).
@@ -369,16 +377,50 @@ Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list)
   max {op['max']:.3f}; {100 * op['share_used']:.0f}% neither off (< 0.05) nor saturated (> 0.95).
 {drift_line}
 """
-    if written and written.strip():
-        text += f"\n{NOTES_HEADING}\n\n{written.strip()}\n"
+    if notes and notes.strip():
+        text += f"\n{NOTES_HEADING}\n\n{notes.strip()}\n"
     path.write_text(text)
 
 
-def read_notes(notes_dir: Path | None, name: str) -> str | None:
-    """The card's written part (``<notes_dir>/<name>.md``, ``NOTES_DIR`` by default), or None
-    where there is none."""
+def notes_pin(path: Path) -> str | None:
+    """The weights digest (a prefix) a card's notes file pins on its first line, or None."""
+    first = path.read_text().partition("\n")[0].strip()
+    match = NOTES_PIN.fullmatch(first)
+    return match.group(1) if match else None
+
+
+def read_notes(name: str, weights_sha256: str, notes_dir: Path | None = None, log=print) -> str | None:
+    """The notes of ``name``'s card (``<notes_dir>/<name>.md``, ``NOTES_DIR`` by default) without
+    their pin line, or None where there are none or they are pinned to other weights (said in
+    the log: a candidate shipped under the bundled model's name does not get its notes)."""
     path = (NOTES_DIR if notes_dir is None else notes_dir) / f"{name}.md"
-    return path.read_text() if path.is_file() else None
+    if not path.is_file():
+        return None
+    pin = notes_pin(path)
+    if pin is None or not weights_sha256.startswith(pin):
+        log(f"[ship] {name}: the notes {path} are left out of this card: they are pinned to "
+            f"{'no weights' if pin is None else f'weights {pin}'}, the card is of weights {weights_sha256[:12]} "
+            f"(pin them with a first line <!-- weights: {weights_sha256[:12]} --> once they are true of these)")
+        return None
+    return path.read_text().partition("\n")[2]
+
+
+def publish_card(models_dir: Path, name: str, rigger: Rigger, numbers: dict, history: list[dict],
+                 notes_dir: Path | None = None, log=print) -> Path:
+    """Write ``<name>.md`` into ``models_dir``: the card of ``numbers`` (the content of
+    ``<name>.json``) for ``rigger``'s weights, with the training chain its metadata records and
+    ``history`` as its last run's learning curve. -> the card's path."""
+    meta = dict(rigger.metadata)
+    meta["data"] = {**meta["data"], "test": numbers["test_split"]}
+    meta["parameters"] = f"{rigger.model.num_parameters():,}"
+    meta["model_config"] = rigger.cfg.to_dict()
+    chain = training_chain(rigger.metadata, history)
+    trained_on = meta.get("hardware") or numbers.get("trained_on") or "hardware not recorded"
+    path = models_dir / f"{name}.md"
+    write_card(path, name, numbers["command"], meta, chain, numbers["evaluation"], numbers["blob_sanity"],
+               numbers["train_minutes"], trained_on,
+               read_notes(name, numbers["weights_sha256"], notes_dir, log))
+    return path
 
 
 def published_evaluation(models_dir: Path, name: str, weights_sha256: str, sequences: list[EvalSequence],
@@ -437,56 +479,58 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     # of an identity held out whole when the run has one.
     unseen = [s for s in sequences if s.name.split("/")[0] in set(cfg.test_identities)]
     (unseen or sequences)[0].frames[0].mesh.export(models_dir / f"{name}.sample.ply")
-    meta = dict(rigger.metadata)
     # The test split as evaluated now (a run trained before the split's definition changed
     # recorded another; test identities are held out whole, so its training is unaffected).
-    test_split = {"sequences": len(sequences), "frames": sum(len(s.frames) for s in sequences),
-                  "names": [s.name for s in sequences]}
-    meta["data"] = {**meta["data"], "test": test_split}
-    meta["parameters"] = f"{rigger.model.num_parameters():,}"
-    meta["model_config"] = rigger.cfg.to_dict()
     numbers = {"name": name, "command": command, "evaluation": result, "blob_sanity": sanity,
                "max_targets": max_targets, "resolution": resolution, "train_minutes": train_minutes,
-               "weights_sha256": summary["weights_sha256"], "test_split": test_split}
+               "weights_sha256": summary["weights_sha256"], "test_split": split_record(sequences)}
+    if not rigger.metadata.get("hardware"):
+        numbers["trained_on"] = f"{hardware()} (read when shipping; the run did not record it)"
+    publish_card(models_dir, name, rigger, numbers, summary["history"], notes_dir, log)
     (models_dir / f"{name}.json").write_text(json.dumps(numbers, indent=1))
-    trained_on = meta.get("hardware") or f"{hardware()} (read when shipping; the run did not record it)"
-    write_card(models_dir / f"{name}.md", name, command, meta, chain, result, sanity, train_minutes, trained_on,
-               read_notes(notes_dir, name))
     size = (models_dir / f"{name}.safetensors").stat().st_size / 1e6
     log(f"[ship] {name}: {models_dir / name}.safetensors ({size:.1f} MB), .json, .md "
         f"in {(time.perf_counter() - t0) / 60:.1f} min")
     return numbers
 
 
+def split_record(sequences: list[EvalSequence]) -> dict:
+    """What a card records of its test split: its sequences' names and counts."""
+    return {"sequences": len(sequences), "frames": sum(len(s.frames) for s in sequences),
+            "names": [s.name for s in sequences]}
+
+
+CARD_KEYS = ("command", "evaluation", "blob_sanity", "train_minutes", "weights_sha256")
+
+
 def rewrite_card(models_dir: Path, name: str, notes_dir: Path | None = None, log=print) -> Path:
-    """Write ``name``'s card again from its published files and its written part, measuring
-    nothing. -> the card's path. The card's JSON must be of the checkpoint beside it."""
+    """Write ``name``'s card again from its published files and its notes, measuring nothing.
+    -> the card's path. The card's JSON must be of the checkpoint beside it. A JSON shipped
+    before it kept the test split's record gets it, read once from the data."""
     ckpt, card_json = models_dir / f"{name}.safetensors", models_dir / f"{name}.json"
     for path in (ckpt, card_json):
         if not path.is_file():
             raise CanorError(f"{path} does not exist: ship {name} first (python -m training.ship {name} ...)")
-    numbers = json.loads(card_json.read_text())
+    try:
+        numbers = json.loads(card_json.read_text())
+    except ValueError as exc:
+        raise CanorError(f"{card_json} is not a card's JSON: {exc}") from None
+    missing = [k for k in CARD_KEYS if not isinstance(numbers, dict) or k not in numbers]
+    if missing:
+        raise CanorError(f"{card_json} lacks {', '.join(missing)}: ship {name} again to write its card")
     rigger = Rigger.load(ckpt)
-    if numbers.get("weights_sha256") != weights_digest(rigger.model):
+    if numbers["weights_sha256"] != weights_digest(rigger.model):
         raise CanorError(f"{card_json} was measured on other weights than {ckpt}: ship {name} again")
-    meta = dict(rigger.metadata)
-    test_split = numbers.get("test_split")
-    if test_split is None:  # a card shipped before the JSON kept its split: read the split once, keep it
-        sequences = run_test_sequences(meta["train_config"], log=log)
+    keep_split = "test_split" not in numbers
+    if keep_split:
+        sequences = run_test_sequences(rigger.metadata["train_config"], log=log)
         if [s.name for s in sequences] != list(numbers["evaluation"]["sequences"]):
             raise CanorError(f"{card_json} was measured on another test split than its config reads now: "
                              f"ship {name} again")
-        test_split = {"sequences": len(sequences), "frames": sum(len(s.frames) for s in sequences),
-                      "names": [s.name for s in sequences]}
-        card_json.write_text(json.dumps({**numbers, "test_split": test_split}, indent=1))
-    meta["data"] = {**meta["data"], "test": test_split}
-    meta["parameters"] = f"{rigger.model.num_parameters():,}"
-    meta["model_config"] = rigger.cfg.to_dict()
-    chain = training_chain(rigger.metadata, rigger.metadata.get("history", []))
-    trained_on = meta.get("hardware") or f"{hardware()} (read when shipping; the run did not record it)"
-    path = models_dir / f"{name}.md"
-    write_card(path, name, numbers["command"], meta, chain, numbers["evaluation"], numbers["blob_sanity"],
-               numbers["train_minutes"], trained_on, read_notes(notes_dir, name))
+        numbers["test_split"] = split_record(sequences)
+    path = publish_card(models_dir, name, rigger, numbers, run_history(ckpt, rigger.metadata), notes_dir, log)
+    if keep_split:
+        card_json.write_text(json.dumps(numbers, indent=1))
     log(f"[ship] {name}: {path} written again from {ckpt.name} and {card_json.name} (nothing measured)")
     return path
 
@@ -527,30 +571,37 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("name", help="the model's name: canor_core.load(name) finds it")
-    parser.add_argument("--preset", choices=sorted(TRAIN_PRESETS), default="tiny")
+    parser.add_argument("--preset", choices=sorted(TRAIN_PRESETS), help="a training preset (default: tiny)")
     parser.add_argument("--config", help="a TOML file of TrainConfig fields")
     parser.add_argument("--models-dir", default=str(MODELS_DIR))
-    parser.add_argument("--max-targets", type=int, default=6, help="target frames per test sequence")
-    parser.add_argument("--resolution", type=int, default=128)
+    parser.add_argument("--max-targets", type=int, help="target frames per test sequence (default: 6)")
+    parser.add_argument("--resolution", type=int, help="marching-cubes resolution of the decoded shapes (default: 128)")
     parser.add_argument("--reuse-evaluation", action="store_true",
                         help="keep the published evaluation if it measured these weights (blob skinning and keep "
                              "my mesh are measured again; rewrites the card)")
     parser.add_argument("--card-only", action="store_true",
-                        help="write the published model's card again from its files and its written part "
-                             "(docs/cards/<name>.md), measuring nothing; takes no training options")
+                        help="write the published model's card again from its files and its notes "
+                             "(docs/cards/<name>.md), measuring nothing; takes no training or evaluation options")
     parser.add_argument("overrides", nargs="*", help="key=value TrainConfig overrides")
     args = parser.parse_intermixed_args(argv)
     if args.card_only:
-        if args.overrides or args.config or args.reuse_evaluation:
-            print("error: --card-only writes the published card again: it takes no training config, overrides "
-                  "or --reuse-evaluation", file=sys.stderr)
+        given = [flag for flag, value in (("--preset", args.preset), ("--config", args.config),
+                                          ("--max-targets", args.max_targets), ("--resolution", args.resolution),
+                                          ("--reuse-evaluation", args.reuse_evaluation or None))
+                 if value is not None] + args.overrides
+        if given:
+            print(f"error: --card-only writes the published card again, measuring nothing: it takes no "
+                  f"training or evaluation options ({' '.join(given)})", file=sys.stderr)
             return 2
         try:
             rewrite_card(Path(args.models_dir), args.name)
-        except CanorError as exc:
+        except (CanorError, OSError, ValueError) as exc:  # a data folder gone, unreadable files
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return 0
+    args.preset = args.preset or "tiny"
+    args.max_targets = 6 if args.max_targets is None else args.max_targets
+    args.resolution = 128 if args.resolution is None else args.resolution
     try:
         cfg = build_config(args.preset, args.config, parse_overrides(args.overrides))
     except (ValueError, TypeError, OSError) as exc:
