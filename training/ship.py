@@ -382,11 +382,17 @@ Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list)
     path.write_text(text)
 
 
+def split_notes(text: str) -> tuple[str | None, str]:
+    """A card's notes -> (the weights digest prefix their first line pins, or None; the notes
+    after that line)."""
+    first, _, body = text.partition("\n")
+    match = NOTES_PIN.fullmatch(first.strip())
+    return (match.group(1), body) if match else (None, body)
+
+
 def notes_pin(path: Path) -> str | None:
     """The weights digest (a prefix) a card's notes file pins on its first line, or None."""
-    first = path.read_text().partition("\n")[0].strip()
-    match = NOTES_PIN.fullmatch(first)
-    return match.group(1) if match else None
+    return split_notes(path.read_text())[0]
 
 
 def read_notes(name: str, weights_sha256: str, notes_dir: Path | None = None, log=print) -> str | None:
@@ -396,13 +402,13 @@ def read_notes(name: str, weights_sha256: str, notes_dir: Path | None = None, lo
     path = (NOTES_DIR if notes_dir is None else notes_dir) / f"{name}.md"
     if not path.is_file():
         return None
-    pin = notes_pin(path)
+    pin, body = split_notes(path.read_text())
     if pin is None or not weights_sha256.startswith(pin):
         log(f"[ship] {name}: the notes {path} are left out of this card: they are pinned to "
             f"{'no weights' if pin is None else f'weights {pin}'}, the card is of weights {weights_sha256[:12]} "
             f"(pin them with a first line <!-- weights: {weights_sha256[:12]} --> once they are true of these)")
         return None
-    return path.read_text().partition("\n")[2]
+    return body
 
 
 def publish_card(models_dir: Path, name: str, rigger: Rigger, numbers: dict, history: list[dict],
