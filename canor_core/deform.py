@@ -194,6 +194,12 @@ class SurfaceTracker:
     vertex: the pull fades with the rest pull's length, to nothing at ``rest_tolerance``
     (normalized units; the default is the reach of two steps of 0.02; None: no fading).
 
+    ``strain_tolerance`` (relative): the pull is trusted where it brings the mesh's edges back
+    toward their rest lengths and faded where it changes them more than skinning did, to nothing
+    where it adds that many times skinning's own strain at a vertex (the mean of |length / rest
+    length - 1| over its edges). It keeps what the decoder restores at a joint and drops its
+    error where skinning already kept the mesh's shape (``docs/experiments/2026-12-14-keep-my-mesh.md``).
+
     ``gate``: a trust of its own, ``gate(field, skinned points (S, 3)) -> (S,)`` in [0, 1], scales
     each queried point's pull (e.g. a learned one, ``benchmarks/learned_gate.py``).
 
@@ -210,6 +216,7 @@ class SurfaceTracker:
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
                  spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
                  rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None,
+                 strain_tolerance: float | None = 1.0,
                  gate: Callable[[Callable[[torch.Tensor], torch.Tensor], torch.Tensor], torch.Tensor] | None = None):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
@@ -236,6 +243,15 @@ class SurfaceTracker:
             raise ValueError(f"blend_tolerance must be positive or None (no gate); got {blend_tolerance!r}")
         self.blend_tolerance = blend_tolerance
         self.gate = gate
+        if strain_tolerance is not None and not strain_tolerance > 0:
+            raise ValueError(f"strain_tolerance must be positive or None (no gate); got {strain_tolerance!r}")
+        self.strain_tolerance = strain_tolerance
+        self.edges = self.rest_lengths = None  # (E, 2) welded edges and their rest lengths (E,)
+        if self.faces is not None and len(self.faces):
+            f = self.faces
+            edges = torch.unique(torch.sort(torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), dim=1)[0], dim=0)
+            lengths = (self.points[edges[:, 0]] - self.points[edges[:, 1]]).norm(dim=-1)
+            self.edges, self.rest_lengths = edges[lengths > 0], lengths[lengths > 0]
         W = len(self.points)
         self.rest_pull = None  # (S, 3) the rest mesh's pull toward the decoded rest surface (set_rest_field)
         self.queried = None  # (S,) welded points the decoder is asked at; None: all
@@ -318,6 +334,14 @@ class SurfaceTracker:
         folded = (normals(skinned + correction) * n_skin).sum(-1) < 0
         return correction if not folded.any() else torch.zeros_like(correction)  # skinning folds nothing new
 
+    def _strain(self, p: torch.Tensor) -> torch.Tensor:
+        """Per point, the mean over its edges of |length / rest length - 1|. Shapes: (W, 3) -> (W,)"""
+        e = self.edges
+        s = ((p[e[:, 0]] - p[e[:, 1]]).norm(dim=-1) / self.rest_lengths - 1.0).abs()  # (E,)
+        total = torch.zeros(len(p)).index_add_(0, e.reshape(-1), s.repeat_interleave(2))
+        count = torch.zeros(len(p)).index_add_(0, e.reshape(-1), torch.ones(2 * len(s)))
+        return total / count.clamp_min(1.0)
+
     def set_rest_field(self, field: Callable[[torch.Tensor], torch.Tensor]) -> None:
         """The decoded surface of the rest pose. The rest mesh's own pull toward it (the
         decoder's reconstruction error, not motion) is then subtracted from every frame's
@@ -362,5 +386,14 @@ class SurfaceTracker:
                 # shape, and what the decoder changes there is its own noise.
                 moved = (p - self.points).norm(dim=-1, keepdim=True)  # (V, 1)
                 correction = correction * (moved / self.motion_scale).clamp(max=1.0)
+            if self.strain_tolerance is not None and self.edges is not None:
+                # Trusted where it brings the mesh's edges back toward their rest lengths (what
+                # skinning loses at a joint); faded where it stretches or shrinks them more than
+                # skinning did, to nothing where it adds ``strain_tolerance`` times skinning's own
+                # strain: where skinning kept the edges, the decoder's change is its own error.
+                skinned = self._strain(p)  # (W,)
+                worse = (self._strain(p + correction) - skinned).clamp(min=0.0)
+                allowed = (self.strain_tolerance * skinned).clamp_min(1e-6)
+                correction = correction * (1.0 - worse / allowed).clamp(min=0.0)[:, None]
             p = p + self._unfold(p, correction)
         return self._unweld(p)

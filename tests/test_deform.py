@@ -33,7 +33,9 @@ def test_radius_edit_scales_about_the_blob_center():
 
 def test_tracking_pulls_skinned_vertices_onto_the_level_set():
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.25)
-    track = SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), iterations=4, max_step=0.02)
+    # The pull itself, without the strain gate (a bare field that swells a still sphere).
+    track = SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), iterations=4, max_step=0.02,
+                           strain_tolerance=None)
 
     def field(p):  # a sphere of radius 0.3 as logits, positive inside
         return 20.0 * (0.3 - p.norm(dim=-1))
@@ -44,11 +46,13 @@ def test_tracking_pulls_skinned_vertices_onto_the_level_set():
     assert np.allclose(np.linalg.norm(track(one_blob(), None), axis=1), 0.25, atol=1e-5)
     # On a big mesh the pull is computed at a subset of vertices and spread over the edges.
     fine = trimesh.creation.icosphere(subdivisions=5, radius=0.25)
-    sparse = SurfaceTracker(fine.vertices, fine.faces, one_blob(), iterations=4, max_queries=1000)
+    sparse = SurfaceTracker(fine.vertices, fine.faces, one_blob(), iterations=4, max_queries=1000,
+                            strain_tolerance=None)
     assert len(sparse.queried) == 1000 < len(fine.vertices)
     radii = np.linalg.norm(sparse(one_blob(), field), axis=1)
     assert abs(radii.mean() - 0.3) < 0.005 and radii.std() < 0.005
-    short = SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), iterations=1, max_step=0.02)
+    short = SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), iterations=1, max_step=0.02,
+                           strain_tolerance=None)
     assert np.linalg.norm(short(one_blob(), field), axis=1).max() < 0.25 + 0.02 + 1e-5
 
 
@@ -64,7 +68,7 @@ def test_a_gate_scales_each_queried_pull_by_its_trust():
         assert field_seen is field and start.shape == (len(sphere.vertices), 3)
         return (start[:, 2] > 0).float()
 
-    options = dict(iterations=4, max_step=0.02, smoothing=0)
+    options = dict(iterations=4, max_step=0.02, smoothing=0, strain_tolerance=None)
     free = np.linalg.norm(SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), **options)(one_blob(), field),
                           axis=1)
     gated = np.linalg.norm(SurfaceTracker(sphere.vertices, sphere.faces, one_blob(), gate=trust_upper,
@@ -94,7 +98,7 @@ def test_tracking_trusts_the_decoder_only_where_it_reproduced_the_rest_surface()
 
     def radii(rest_tolerance):
         track = SurfaceTracker(sphere.vertices, sphere.faces, rest, iterations=2, smoothing=0,
-                               rest_tolerance=rest_tolerance)
+                               rest_tolerance=rest_tolerance, strain_tolerance=None)
         track.set_rest_field(rest_field)
         return np.linalg.norm(track(moved, posed_field) - shift.numpy(), axis=1)
 
@@ -109,6 +113,34 @@ def two_blobs(right_shift=(0.0, 0.0, 0.0), s=0.1) -> Blobs:
     x = torch.tensor([[[-0.2, 0.0, 0.0], [0.2, 0.0, 0.0]]]) + torch.tensor([[0.0, 0.0, 0.0], list(right_shift)])
     return Blobs(x=x, r=torch.tensor([[[1.0, 0, 0, 0]] * 2]), s=torch.full((1, 2, 1), s),
                  o=torch.ones(1, 2), f=torch.zeros(1, 2, 4))
+
+
+def test_strain_gate_keeps_a_pull_that_restores_the_rest_edges_and_drops_one_that_stretches_them():
+    """``strain_tolerance`` (the default) applies the pull where it brings the mesh's edges back
+    toward their rest lengths and fades it where it changes them more than skinning did. A sphere
+    skinned by a blob grown by 1.2 (every edge 20 % long): a field that keeps the sphere's rest
+    size on its upper half pulls it back (its edges regain their rest lengths: tracked); one 10 %
+    larger still on its lower half pulls it out (the edges 32 % long, 12 % more than skinning's
+    20 %, past a tolerance of half of it: the mesh stays skinned there)."""
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.25)
+    rest = one_blob(s=0.2)
+    grown = Blobs(x=rest.x, r=rest.r, s=rest.s * 1.2, o=rest.o, f=rest.f)  # skinning: radius 0.3
+
+    def field(p):  # radius 0.25 above the equator, 0.33 below, as logits (positive inside)
+        return 20.0 * (torch.where(p[:, 2] > 0, 0.25, 0.33) - p.norm(dim=-1))
+
+    for bad in (0.0, -0.01):
+        with pytest.raises(ValueError, match="strain_tolerance"):
+            SurfaceTracker(sphere.vertices, sphere.faces, rest, strain_tolerance=bad)
+    options = dict(iterations=4, max_step=0.02, smoothing=0)
+    radii = {tol: np.linalg.norm(SurfaceTracker(sphere.vertices, sphere.faces, rest, strain_tolerance=tol,
+                                                **options)(grown, field), axis=1) for tol in (None, 0.5)}
+    upper, lower = sphere.vertices[:, 2] > 0.05, sphere.vertices[:, 2] < -0.05
+    assert np.allclose(radii[None][upper], 0.25, atol=2e-3) and np.allclose(radii[None][lower], 0.33, atol=2e-3)
+    assert np.allclose(radii[0.5][upper], 0.25, atol=2e-3)  # back to its rest edges: tracked
+    assert np.allclose(radii[0.5][lower], 0.3, atol=1e-6)  # stretched further: left skinned
+    without_faces = SurfaceTracker(sphere.vertices, None, rest, strain_tolerance=0.5, **options)(grown, field)
+    assert np.allclose(np.linalg.norm(without_faces, axis=1)[lower], 0.33, atol=2e-3)  # no edges: no gate
 
 
 def test_blend_spread_is_zero_where_the_blobs_agree_and_grows_at_a_joint():
@@ -146,7 +178,8 @@ def test_blend_gate_keeps_skinning_where_one_blob_carries_the_mesh():
     skinned = blob_skinning(rod.vertices, rest, bent)
     moved = {}
     for tol in (None, 0.02):
-        track = SurfaceTracker(rod.vertices, rod.faces, rest, iterations=2, smoothing=0, blend_tolerance=tol)
+        track = SurfaceTracker(rod.vertices, rod.faces, rest, iterations=2, smoothing=0, blend_tolerance=tol,
+                               strain_tolerance=None)
         moved[tol] = np.linalg.norm(track(bent, field) - skinned, axis=1)
     side = np.linalg.norm(rod.vertices[:, 1:], axis=1) > 0.099  # not the end caps
     ends, joint = side & (np.abs(rod.vertices[:, 0]) > 0.35), side & (np.abs(rod.vertices[:, 0]) < 0.03)
@@ -195,7 +228,8 @@ def rigger(fitted, tmp_path_factory):
 def test_tracker_lands_the_users_mesh_closer_to_the_decoded_surface(rigger, toy_mesh):
     rig = rigger.rig(toy_mesh)
     pose = rigger.pose_of(toy_pose_mesh((1.5, 0.12)), rig)
-    absolute = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces, relative_to_rest=False)(pose)
+    absolute = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces, relative_to_rest=False,
+                              strain_tolerance=None)(pose)  # the pull alone (the gate: its own test)
     skinned = rigger.tracker(rig, toy_mesh.vertices, toy_mesh.faces, iterations=0)(pose)
     assert absolute.shape == toy_mesh.vertices.shape and np.isfinite(absolute).all()
 
