@@ -10,7 +10,8 @@ measured for both. Prints, per clip, the mean change (keep my mesh minus skinnin
 normalized units; negative: the correction brought the mesh closer), and per quantity the
 tracker knows at a vertex (its rest error, the raw and the residual pull, the blobs' spread, how
 far the blobs moved it, the decoded logit and gradient norm at the skinned vertex, the
-correction's length), the mean change in each fifth of the corrected vertices. A quantity that
+correction's length, the change of strain it makes: ``SurfaceTracker.strain_tolerance``), the
+mean change in each fifth of the corrected vertices. A quantity that
 could gate the correction has fifths of opposite sign on every clip alike. ``--by-blob``: the
 mean change per blob instead (vertices by the blob whose kernel leads them at rest), and per blob
 the share of clips on which it has its more frequent sign: a blob (a part, as the codebook reads
@@ -37,16 +38,6 @@ from training.evaluate import card_test_clips, target_frames  # noqa: E402
 QUANTITIES = ("rest_err", "raw", "resid", "spread", "moved", "logit", "grad", "corr", "strain")
 
 
-def strain(vertices: np.ndarray, rest: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Per vertex, the mean over its edges of |length / rest length - 1|. Shapes: (V, 3) x2, (E, 2) -> (V,)"""
-    rest_len = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
-    ok = rest_len > 1e-9
-    e, s = edges[ok], np.abs(np.linalg.norm(vertices[edges[ok, 0]] - vertices[edges[ok, 1]], axis=1) / rest_len[ok] - 1)
-    total = np.bincount(e.ravel(), np.repeat(s, 2), len(vertices))
-    count = np.bincount(e.ravel(), None, len(vertices))
-    return total / np.maximum(count, 1)
-
-
 def clip_rows(rigger: Rigger, seq, max_targets: int) -> dict[str, np.ndarray]:
     """Per vertex and target (concatenated): the quantities and both distances to the truth."""
     src = seq.frames[0]
@@ -57,9 +48,7 @@ def clip_rows(rigger: Rigger, seq, max_targets: int) -> dict[str, np.ndarray]:
                            max_queries=10**9)
     with torch.no_grad():
         probe.set_rest_field(rigger.field(rigger._decode(rig, rigger.posed_blobs(rig, None), 1)))
-    rest_n = norm.to_normalized(src.mesh.vertices)
-    faces = np.asarray(src.mesh.faces)
-    edges = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
+    first = np.unique(probe.copies, return_index=True)[1]  # a vertex of each welded point
     rows = []
     for t in target_frames(len(seq.frames), max_targets):
         target = seq.frames[t]
@@ -86,7 +75,8 @@ def clip_rows(rigger: Rigger, seq, max_targets: int) -> dict[str, np.ndarray]:
                      "spread": blend_spread(probe.points, probe.weights, probe.rest, posed, p).numpy()[c],
                      "moved": (p - probe.points).norm(dim=-1).numpy()[c], "logit": logit.detach().numpy()[c],
                      "grad": grad.norm(dim=-1).numpy()[c], "corr": np.linalg.norm(kept - skinned, axis=1),
-                     "strain": strain(kept, rest_n, edges) - strain(skinned, rest_n, edges),
+                     "strain": (probe._strain(torch.as_tensor(kept[first], dtype=torch.float32))
+                                - probe._strain(p)).numpy()[c],
                      "d_skin": truth.query(skinned)[0], "d_keep": truth.query(kept)[0]})
     return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
 
