@@ -108,7 +108,7 @@ def test_iou_points_are_drawn_per_target_in_a_tight_box_holding_every_shape_what
     with pytest.raises(ValueError, match="left .* IoU box"):
         evaluate_sequence(rigger, seq, 2, 32, methods=("keep_my_mesh",),
                           tracker_options={"max_step": 0.5, "iterations": 4, "rest_tolerance": None,
-                                           "motion_scale": 0.0})
+                                           "motion_scale": 0.0, "strain_tolerance": None})
 
 
 def test_skin_parts_name_the_dominant_bone_of_the_nearest_weighted_vertex():
