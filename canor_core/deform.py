@@ -194,7 +194,8 @@ class SurfaceTracker:
     vertex: the pull fades with the rest pull's length, to nothing at ``rest_tolerance``
     (normalized units; the default is the reach of two steps of 0.02; None: no fading).
 
-    ``strain_tolerance`` (relative): the pull is trusted where it brings the mesh's edges back
+    ``strain_tolerance`` (relative; off by default until every card is measured with it, 1.0 is
+    the value measured): the pull is trusted where it brings the mesh's edges back
     toward their rest lengths and faded where it changes them more than skinning did, to nothing
     where it adds that many times skinning's own strain at a vertex (the mean of |length / rest
     length - 1| over its edges). It keeps what the decoder restores at a joint and drops its
@@ -216,7 +217,7 @@ class SurfaceTracker:
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
                  spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
                  rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None,
-                 strain_tolerance: float | None = 1.0,
+                 strain_tolerance: float | None = None,
                  gate: Callable[[Callable[[torch.Tensor], torch.Tensor], torch.Tensor], torch.Tensor] | None = None):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
