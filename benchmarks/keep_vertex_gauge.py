@@ -45,7 +45,7 @@ def clip_rows(rigger: Rigger, seq, max_targets: int) -> dict[str, np.ndarray]:
     rig = rigger.rig(src.mesh, seed=0)
     track = rigger.tracker(rig, src.mesh.vertices, src.mesh.faces, max_queries=10**9)  # the add-on's, all queried
     probe = SurfaceTracker(norm.to_normalized(src.mesh.vertices), src.mesh.faces, rig.blobs, c=rigger.cfg.kernel_c,
-                           max_queries=10**9)
+                           max_queries=10**9, strain_tolerance=1.0)  # the gate's edges, for the strain column
     with torch.no_grad():
         probe.set_rest_field(rigger.field(rigger._decode(rig, rigger.posed_blobs(rig, None), 1)))
     first = np.unique(probe.copies, return_index=True)[1]  # a vertex of each welded point

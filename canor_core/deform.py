@@ -247,8 +247,8 @@ class SurfaceTracker:
         if strain_tolerance is not None and not strain_tolerance > 0:
             raise ValueError(f"strain_tolerance must be positive or None (no gate); got {strain_tolerance!r}")
         self.strain_tolerance = strain_tolerance
-        self.edges = self.rest_lengths = None  # (E, 2) welded edges and their rest lengths (E,)
-        if self.faces is not None and len(self.faces):
+        self.edges = self.rest_lengths = None  # (E, 2) welded edges and their rest lengths (E,), for the gate
+        if strain_tolerance is not None and self.faces is not None and len(self.faces):
             f = self.faces
             edges = torch.unique(torch.sort(torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), dim=1)[0], dim=0)
             lengths = (self.points[edges[:, 0]] - self.points[edges[:, 1]]).norm(dim=-1)

@@ -116,7 +116,7 @@ def two_blobs(right_shift=(0.0, 0.0, 0.0), s=0.1) -> Blobs:
 
 
 def test_strain_gate_keeps_a_pull_that_restores_the_rest_edges_and_drops_one_that_stretches_them():
-    """``strain_tolerance`` (the default) applies the pull where it brings the mesh's edges back
+    """``strain_tolerance`` (off by default) applies the pull where it brings the mesh's edges back
     toward their rest lengths and fades it where it changes them more than skinning did. A sphere
     skinned by a blob grown by 1.2 (every edge 20 % long): a field that keeps the sphere's rest
     size on its upper half pulls it back (its edges regain their rest lengths: tracked); one 10 %
