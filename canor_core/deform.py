@@ -201,6 +201,12 @@ class SurfaceTracker:
     length - 1| over its edges). It keeps what the decoder restores at a joint and drops its
     error where skinning already kept the mesh's shape (``docs/experiments/2026-12-14-keep-my-mesh.md``).
 
+    ``strain_floor`` (off by default; 0.05 is the value measured): the pull is trusted only where
+    skinning bent the mesh. It is faded by skinning's own strain at a vertex (smoothed over its
+    edges), to nothing where skinning kept every edge's rest length: a part the blobs carry
+    rigidly, or an idle pose, is where skinning is exact up to the blobs' motion, and what the
+    decoder changes there is its own error. Full from ``strain_floor``.
+
     ``gate``: a trust of its own, ``gate(field, skinned points (S, 3)) -> (S,)`` in [0, 1], scales
     each queried point's pull (e.g. a learned one, ``benchmarks/learned_gate.py``).
 
@@ -217,7 +223,7 @@ class SurfaceTracker:
                  iterations: int = 2, max_step: float = 0.02, smoothing: int = 2, max_queries: int = 2048,
                  spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
                  rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None,
-                 strain_tolerance: float | None = None,
+                 strain_tolerance: float | None = None, strain_floor: float | None = None,
                  gate: Callable[[Callable[[torch.Tensor], torch.Tensor], torch.Tensor], torch.Tensor] | None = None):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
@@ -247,8 +253,11 @@ class SurfaceTracker:
         if strain_tolerance is not None and not strain_tolerance > 0:
             raise ValueError(f"strain_tolerance must be positive or None (no gate); got {strain_tolerance!r}")
         self.strain_tolerance = strain_tolerance
+        if strain_floor is not None and not strain_floor > 0:
+            raise ValueError(f"strain_floor must be positive or None (no floor); got {strain_floor!r}")
+        self.strain_floor = strain_floor
         self.edges = self.rest_lengths = None  # (E, 2) welded edges and their rest lengths (E,), for the gate
-        if strain_tolerance is not None and self.faces is not None and len(self.faces):
+        if (strain_tolerance is not None or strain_floor is not None) and self.faces is not None and len(self.faces):
             f = self.faces
             edges = torch.unique(torch.sort(torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), dim=1)[0], dim=0)
             lengths = (self.points[edges[:, 0]] - self.points[edges[:, 1]]).norm(dim=-1)
@@ -396,5 +405,9 @@ class SurfaceTracker:
                 worse = (self._strain(p + correction) - skinned).clamp(min=0.0)
                 allowed = (self.strain_tolerance * skinned).clamp_min(1e-6)
                 correction = correction * (1.0 - worse / allowed).clamp(min=0.0)[:, None]
+            if self.strain_floor is not None and self.edges is not None:
+                # Only where skinning bent the mesh (a joint): where it kept the edges, it is exact.
+                bent = torch.from_numpy(np.ascontiguousarray(self._smooth(self._strain(p).numpy(), self.smoothing)))
+                correction = correction * (bent / self.strain_floor).clamp(max=1.0)[:, None]
             p = p + self._unfold(p, correction)
         return self._unweld(p)

@@ -189,6 +189,38 @@ def test_blend_gate_keeps_skinning_where_one_blob_carries_the_mesh():
     assert np.allclose(moved[0.02][joint], moved[None][joint], atol=1e-4)  # the joint is tracked as before
 
 
+def test_strain_floor_keeps_skinning_where_it_kept_the_edges():
+    """With ``strain_floor`` the decoder's pull is applied only where skinning strained the mesh:
+    at the joint of a bent rod (its edges 2 % off their rest lengths), not at its ends, which one
+    blob carries rigidly (every edge its rest length)."""
+    rod = trimesh.creation.cylinder(radius=0.1, height=0.8, sections=24,
+                                    transform=trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    rod = rod.subdivide().subdivide()
+    rest, bent = two_blobs(), two_blobs(right_shift=(0.0, 0.0, 0.1))
+
+    def field(p):  # the bent rod 0.02 thicker: it pulls every vertex out by 0.02
+        lift = 0.1 * skinning_weights(torch.nn.functional.pad(p[:, :1], (0, 2)), rest)[:, 1]
+        return 20.0 * (0.12 - torch.stack([p[:, 1], p[:, 2] - lift], -1).norm(dim=-1))
+
+    for bad in (0.0, -0.01):
+        with pytest.raises(ValueError, match="strain_floor"):
+            SurfaceTracker(rod.vertices, rod.faces, rest, strain_floor=bad)
+    skinned = blob_skinning(rod.vertices, rest, bent)
+    moved = {}
+    for floor in (None, 0.01):
+        track = SurfaceTracker(rod.vertices, rod.faces, rest, iterations=2, smoothing=0, strain_floor=floor,
+                               strain_tolerance=None)
+        moved[floor] = np.linalg.norm(track(bent, field) - skinned, axis=1)
+    side = np.linalg.norm(rod.vertices[:, 1:], axis=1) > 0.099  # not the end caps
+    ends, joint = side & (np.abs(rod.vertices[:, 0]) > 0.35), side & (np.abs(rod.vertices[:, 0]) < 0.03)
+    assert ends.sum() > 20 and joint.sum() > 20
+    assert (moved[None][ends | joint] > 0.008).all()  # no floor: the whole rod thickens
+    assert moved[0.01][ends].max() < 1e-4  # rigid: skinning kept
+    assert np.allclose(moved[0.01][joint], moved[None][joint], atol=1e-5)  # strained past the floor: tracked
+    no_faces = SurfaceTracker(rod.vertices, None, rest, iterations=2, smoothing=0, strain_floor=0.01)(bent, field)
+    assert (np.linalg.norm(no_faces - skinned, axis=1)[ends] > 0.008).all()  # no edges: no floor
+
+
 def test_fold_guard_falls_back_to_skinning_only_where_the_correction_folds():
     """A disk of a plane slid sideways (its rim folds) inside a correction off the plane
     (which folds nothing): the guard backs the correction off on the disk and its rim until no
