@@ -47,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clips", nargs="*", help="only the clips whose name contains one of these")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", help="write the per-clip rows here")
+    parser.add_argument("--metric-seed", type=int, default=None,
+                        help="seed of the metric's draws (IoU points, surface samples); rig and poses unchanged")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     parsed = [parse_variant(v) for v in (args.variant or ["default:"])]
@@ -62,11 +64,12 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         # training.evaluate's own scoring (same seeds, same rig and poses for every variant):
         # the default variant gives the card's keep-my-mesh column.
-        row = evaluate_sequence(rigger, seq, args.max_targets, methods=("blob_skinning",))
+        row = evaluate_sequence(rigger, seq, args.max_targets, methods=("blob_skinning",),
+                                metric_seed=args.metric_seed)
         rows[seq.name] = {"skinning": row["blob_skinning"]}
         for name, options in variants.items():
             row = evaluate_sequence(rigger, seq, args.max_targets, methods=("keep_my_mesh",),
-                                    tracker_options=options)
+                                    tracker_options=options, metric_seed=args.metric_seed)
             rows[seq.name][name] = row["keep_my_mesh"]
         line = " ".join(f"{n} {r['iou']:.4f}/{r['cd_l1']:.4f}" for n, r in rows[seq.name].items())
         print(f"[{i}/{len(sequences)}] {seq.name}: {line} ({time.perf_counter() - t0:.0f} s)", flush=True)

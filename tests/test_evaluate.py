@@ -68,6 +68,13 @@ def test_a_bake_that_moves_nothing_scores_exactly_what_blob_skinning_scores(mode
     tracked = evaluate_sequence(Rigger(model), seq, 2, 32, methods=methods)
     assert tracked["blob_skinning"] == skin_only["blob_skinning"]
     assert tracked["keep_my_mesh"]["cd_l1"] != skin_only["keep_my_mesh"]["cd_l1"]  # the tracker moved it
+    # Another draw of the metric (``metric_seed``), the rig and the poses unchanged: new numbers,
+    # and still one draw for both, so the bake that moves nothing still ties.
+    redrawn = evaluate_sequence(Rigger(model), seq, 2, 32, methods=methods, tracker_options={"iterations": 0},
+                                metric_seed=7)
+    assert redrawn["blob_skinning"]["cd_l1"] != skin_only["blob_skinning"]["cd_l1"]
+    for key in ("iou", "cd_l1", "cd_l2"):
+        assert np.isclose(redrawn["keep_my_mesh"][key], redrawn["blob_skinning"][key], rtol=1e-5, atol=0), key
 
 
 def test_iou_points_are_drawn_per_target_in_a_tight_box_holding_every_shape_whatever_is_measured(model, monkeypatch):

@@ -212,12 +212,16 @@ def target_frames(n_frames: int, max_targets: int | None = None) -> list[int]:
 
 def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None = None, resolution: int = 128,
                       seed: int = 0, methods: Sequence[str] = METHODS,
-                      tracker_options: dict | None = None, meshing: dict | None = None) -> dict[str, dict[str, float]]:
+                      tracker_options: dict | None = None, meshing: dict | None = None,
+                      metric_seed: int | None = None) -> dict[str, dict[str, float]]:
     """Mean metrics over the targets of one sequence, per method (those of ``methods``).
     ``tracker_options``: ``SurfaceTracker`` options for keep my mesh (default: the add-on's).
     ``meshing``: how the decoded re-pose is meshed (``mesh_options``: ``Rigger.repose``'s ``slope``
-    and ``edge_steps``; default the add-on's)."""
+    and ``edge_steps``; default the add-on's). ``metric_seed``: the seed of the metric's own draws
+    (IoU points, surface samples) instead of ``seed``, the rig and the poses unchanged: how far a
+    difference between two methods is the metric's sampling."""
     methods = tuple(methods)
+    m_seed = seed if metric_seed is None else metric_seed
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ValueError(f"unknown methods {unknown} (known: {', '.join(METHODS)})")
@@ -226,26 +230,26 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
     norm = rig.normalization
     rest_verts = norm.to_normalized(source.mesh.vertices)
     if "source_unchanged" in methods:
-        src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, seed + 1))
+        src_surface = norm.to_normalized(surface_samples(source.mesh, CHAMFER_POINTS, m_seed + 1))
     if "keep_my_mesh" in methods:
         track = rigger.tracker(rig, source.mesh.vertices, source.mesh.faces, **(tracker_options or {}))
     targets = target_frames(len(seq.frames), max_targets)
     per_method: dict[str, list[dict[str, float]]] = {m: [] for m in METHODS if m in methods}
     for t in targets:
         target = seq.frames[t]
-        true_surface = norm.to_normalized(surface_samples(target.mesh, CHAMFER_POINTS, seed + 2 + t))
+        true_surface = norm.to_normalized(surface_samples(target.mesh, CHAMFER_POINTS, m_seed + 2 + t))
         pose = rigger.pose_of(target.mesh, rig, seed=seed)
         posed = rigger.posed_blobs(rig, pose).to("cpu")
         skinned = trimesh.Trimesh(blob_skinning(rest_verts, rig.blobs, posed), source.mesh.faces, process=False)
         decoded = rigger.decode(rig, pose)
         probe, box = target_iou_points(rigger, rig, pose, decoded, norm.to_normalized(target.mesh.vertices),
-                                       rest_verts, skinned.vertices, seed=(seed, t))
+                                       rest_verts, skinned.vertices, seed=(m_seed, t))
         probe_obj = norm.to_object(probe)
         true_inside = target.inside(probe_obj)
         if "canor" in methods:
             pred_inside = rigger.occupancy(rig, probe_obj, decoded=decoded) > 0.5
             mesh = rigger.repose(rig, pose, resolution=resolution, **mesh_options(meshing))
-            pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, seed + 3)) if len(mesh.faces)
+            pred_surface = (norm.to_normalized(surface_samples(mesh, CHAMFER_POINTS, m_seed + 3)) if len(mesh.faces)
                             else np.zeros((0, 3)))
             per_method["canor"].append(_scores(pred_inside, pred_surface, true_inside, true_surface))
         if "source_unchanged" in methods:
@@ -254,7 +258,7 @@ def evaluate_sequence(rigger: Rigger, seq: EvalSequence, max_targets: int | None
         # The bake is scored on the draw of surface samples skinning is scored on (one seed: the same
         # faces and barycentric points of one mesh), so a bake that moved nothing scores what skinning
         # does, and the two columns differ by what the bake moved, not by two draws' sampling noise.
-        bake_seed = seed + 4
+        bake_seed = m_seed + 4
         if "blob_skinning" in methods:
             skinned_surface = surface_samples(skinned, CHAMFER_POINTS, bake_seed)
             per_method["blob_skinning"].append(_scores(winding_inside(skinned, probe), skinned_surface, true_inside,
