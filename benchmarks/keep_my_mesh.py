@@ -9,6 +9,9 @@ against the target and compared with blob skinning. A variant is ``name:key=valu
 options (``name:`` alone is the add-on's default; ``draws=N``: the tracked field of the rig's first N
 draws, ``Rigger.tracker``). Prints, per variant, the mean IoU and CD-L1 and the clips on which
 it is worse than skinning (IoU lower or CD-L1 higher); with ``--json`` the per-clip rows as well.
+``--split val`` measures the run's validation clips instead (choose a variant there, confirm it on
+the test split); ``--metric-seed N`` draws the metric's points again, rig and poses unchanged (is a
+clip's deficit more than the metric's sampling?).
 This measures accuracy, so timings are not reported.
 """
 
@@ -45,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-targets", type=int, help="targets per clip (default: the card's, else 6)")
     parser.add_argument("--limit", type=int, default=None, help="first N test clips only")
     parser.add_argument("--clips", nargs="*", help="only the clips whose name contains one of these")
+    parser.add_argument("--split", choices=("test", "val"), default="test",
+                        help="the card's test split (default) or the run's validation split, to choose on")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", help="write the per-clip rows here")
     parser.add_argument("--metric-seed", type=int, default=None,
@@ -56,7 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     if len(variants) < len(parsed) or "skinning" in variants:
         parser.error("variant names must differ from each other and from 'skinning' (the baseline)")
     rigger = Rigger.load(args.model)
-    sequences, args.max_targets = card_test_clips(args.model, rigger, args.max_targets, args.limit, args.clips)
+    sequences, args.max_targets = card_test_clips(args.model, rigger, args.max_targets, args.limit, args.clips,
+                                                   args.split)
     if not sequences:
         parser.error("no test clip to measure (see --clips, --limit)")
     rows: dict[str, dict] = {}
@@ -73,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
             rows[seq.name][name] = row["keep_my_mesh"]
         line = " ".join(f"{n} {r['iou']:.4f}/{r['cd_l1']:.4f}" for n, r in rows[seq.name].items())
         print(f"[{i}/{len(sequences)}] {seq.name}: {line} ({time.perf_counter() - t0:.0f} s)", flush=True)
-    print(f"\n{args.model}: {len(rows)} clips, at most {args.max_targets} targets each")
+    print(f"\n{args.model}: {len(rows)} {args.split} clips, at most {args.max_targets} targets each")
     print("| variant | IoU | CD-L1 | clips worse than skinning (IoU / CD-L1) | worst IoU deficit |")
     print("|---|---|---|---|---|")
     for name in ["skinning", *variants]:

@@ -39,11 +39,18 @@ def save_checkpoint(path: str | os.PathLike, model: CanorModel,
     path = Path(path)
     document = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION,
                 "config": model.cfg.to_dict(), "metadata": metadata or {}}
+    tensors = {name: t.detach().to("cpu", dtype).contiguous() for name, t in model.state_dict().items()}
+    return write_checkpoint(path, document, tensors)
+
+
+def write_checkpoint(path: str | os.PathLike, document: dict[str, Any], tensors: dict[str, torch.Tensor]) -> Path:
+    """Write a checkpoint's JSON document and raw tensors (``read_checkpoint``'s pair) atomically,
+    the tensors as they are: e.g. a checkpoint's weights, byte for byte, with other metadata."""
+    path = Path(path)
     try:
         header = json.dumps(document, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: metadata is not plain JSON: {exc}") from None
-    tensors = {name: t.detach().to("cpu", dtype).contiguous() for name, t in model.state_dict().items()}
     atomic_write_bytes(path, save_safetensors(tensors, metadata={METADATA_KEY: header}))
     return path
 

@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from .blobs import Blobs
 from .checkpoint import load_checkpoint
 from .deform import SurfaceTracker, carry_points, centre_turns, skinning_weights
-from .errors import InputError
+from .errors import CheckpointError, InputError
 from .geometry import nearest_distance, point_winding_number, quaternion_to_matrix
 from .meshing import extract_mesh, fitted_bound
 from .model import CanorModel
@@ -439,6 +439,34 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return device
 
 
+# What a checkpoint may set of keep my mesh's tracker (``SurfaceTracker``'s numeric options).
+TRACKER_OPTIONS = ("iterations", "max_step", "smoothing", "max_queries", "spread", "motion_scale", "weld",
+                   "rest_tolerance", "blend_tolerance", "strain_tolerance", "strain_floor")
+
+
+def tracker_options(options: Any, source: str = "the checkpoint's tracker options") -> dict[str, Any]:
+    """A checkpoint's "tracker" metadata, checked: a JSON object of ``TRACKER_OPTIONS`` with
+    numbers (or null, for the options that can be off). None: no options of its own.
+    ``source`` names them in an error."""
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise CheckpointError(f"{source} are not a JSON object: {options!r}")
+    unknown = sorted(set(options) - set(TRACKER_OPTIONS))
+    if unknown:
+        raise CheckpointError(f"{source} set unknown options {unknown} (known: {', '.join(TRACKER_OPTIONS)})")
+    for key, value in options.items():
+        if isinstance(value, bool) or not (value is None or isinstance(value, (int, float))):
+            raise CheckpointError(f"{source} set {key} to {value!r}, not a number")
+    one = Blobs(x=torch.zeros(1, 1, 3), r=torch.tensor([[[1.0, 0.0, 0.0, 0.0]]]), s=torch.full((1, 1, 1), 0.1),
+                o=torch.ones(1, 1), f=torch.zeros(1, 1, 1))
+    try:  # the tracker's own checks, on a one-point mesh
+        SurfaceTracker(np.zeros((1, 3)), None, one, **options)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{source} are invalid: {exc}") from None
+    return dict(options)
+
+
 class Rigger:
     """A loaded CANOR model with the operations the add-on and scripts need.
 
@@ -467,6 +495,9 @@ class Rigger:
             raise ValueError(f"turns must be a positive reach (normalized units) or None; got {turns!r}")
         self.draws, self.turns, self.field_draws = draws, turns, field_draws
         self.track_draws = TRACK_DRAWS  # the draws keep my mesh tracks (``tracker``)
+        # The tracker options this model was shipped with (its card measured keep my mesh with
+        # them; ``training.ship --tracker``): the checkpoint's metadata "tracker".
+        self.tracker_options = tracker_options((metadata or {}).get("tracker"))
         self.device = resolve_device(device)
         self.model = model.to(self.device).eval()
         self.metadata = metadata or {}
@@ -483,6 +514,10 @@ class Rigger:
         path = resolve_model(path)
         device = resolve_device(device)
         model, metadata = load_checkpoint(path, device)
+        try:
+            tracker_options(metadata.get("tracker"))
+        except CheckpointError as exc:
+            raise CheckpointError(f"{path}: {exc}") from None
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
         return cls(model, metadata, model_id=digest, device=device, support=support, draws=draws, turns=turns,
                    field_draws=field_draws)
@@ -684,7 +719,8 @@ class Rigger:
         (the rest pose gives the mesh back unchanged; see ``SurfaceTracker.set_rest_field``).
         ``draws``: how many of the rig's draws the tracked field averages (default ``track_draws``,
         ``TRACK_DRAWS``).
-        ``options`` go to ``SurfaceTracker`` (``iterations=0`` for skinning only).
+        ``options`` go to ``SurfaceTracker`` (``iterations=0`` for skinning only), over the
+        model's own (``tracker_options``, from its checkpoint).
 
         Shapes: vertices (V, 3), faces (F, 3); the function maps a pose to (V, 3).
         """
@@ -695,7 +731,8 @@ class Rigger:
             if faces.size and (faces.min() < 0 or faces.max() >= len(verts)):
                 raise InputError("mesh faces index vertices that do not exist")
         norm = rig.normalization
-        track = SurfaceTracker(norm.to_normalized(verts), faces, rig.blobs, c=self.cfg.kernel_c, **options)
+        track = SurfaceTracker(norm.to_normalized(verts), faces, rig.blobs, c=self.cfg.kernel_c,
+                               **{**self.tracker_options, **options})
 
         draws = self.track_draws if draws is None else draws
         _check_draws("field draws", draws)

@@ -109,3 +109,31 @@ def test_metadata_must_be_json(model, tmp_path):
     with pytest.raises(CheckpointError, match="JSON"):
         save_checkpoint(tmp_path / "m.safetensors", model, {"bad": object()})
     assert not (tmp_path / "m.safetensors").exists()
+
+
+def test_a_checkpoints_tracker_options_are_the_riggers_and_bad_ones_are_refused(model, tmp_path):
+    """A model shipped with its own keep-my-mesh options (metadata "tracker") tracks with them;
+    an option given in the call wins; options this canor_core cannot apply are a clear error."""
+    import numpy as np
+
+    from canor_core import Rigger
+    from canor_core.inference import TRACKER_OPTIONS
+
+    assert "strain_floor" in TRACKER_OPTIONS
+    mesh = __import__("trimesh").creation.icosphere(subdivisions=2, radius=0.4)
+    path = save_checkpoint(tmp_path / "m.safetensors", model, {"tracker": {"iterations": 0}})
+    rigger = Rigger.load(path)
+    assert rigger.tracker_options == {"iterations": 0}
+    rig = rigger.rig(mesh)
+    pose = rig.rest_pose()
+    pose.location[0] += (0.05, 0.0, 0.0)
+    skinned = rigger.tracker(rig, mesh.vertices, mesh.faces)(pose)  # the model's options: skinning only
+    assert np.allclose(skinned, rigger.tracker(rig, mesh.vertices, mesh.faces, iterations=0)(pose))
+    tracked = rigger.tracker(rig, mesh.vertices, mesh.faces, iterations=2)(pose)  # the call's option wins
+    assert np.abs(tracked - skinned).max() > 1e-6
+    for bad, message in (([1], "not a JSON object"), ({"gate": 1}, "unknown options"),
+                         ({"strain_floor": "a"}, "not a number"), ({"strain_floor": -1.0}, "strain_floor must be")):
+        path = save_checkpoint(tmp_path / "bad.safetensors", model, {"tracker": bad})
+        with pytest.raises(CheckpointError, match=message) as info:
+            Rigger.load(path)
+        assert str(path) in str(info.value)

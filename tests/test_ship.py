@@ -93,6 +93,36 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
     assert main(args) == 0  # back to the card's settings (evaluated afresh) for later tests
 
 
+def test_a_model_ships_with_its_own_tracker_options(shipped, tmp_path, capsys):
+    """``--tracker`` stores keep my mesh's options in the published checkpoint (its weights as
+    trained), where the add-on's ``Rigger.tracker`` reads them, and the card measures keep my
+    mesh with them: ``iterations=0`` is blob skinning, to the number."""
+    from canor_core.checkpoint import read_checkpoint
+    from training.train import weights_digest
+
+    run = Path(Rigger.load(shipped / "toy.safetensors").metadata["train_config"]["out_dir"])
+    args = ["toy", "--preset", "test", "--models-dir", str(tmp_path), "--max-targets", "2", "--resolution", "32",
+            f"out_dir={run}", f"cache_dir={run.parent / 'cache'}", "data_workers=1"]
+    for bad in ("gate=1", "strain_floor=-1", "iterations=true"):  # refused before anything runs
+        assert main([*args, "--tracker", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --tracker options") and err.count("\n") == 1, err
+    assert not any(tmp_path.iterdir())
+    assert main([*args, "--tracker", "iterations=0"]) == 0
+    published = Rigger.load(tmp_path / "toy.safetensors")
+    assert published.tracker_options == {"iterations": 0}
+    assert weights_digest(published.model) == weights_digest(Rigger.load(run / "checkpoint.safetensors").model)
+    ours, trained = read_checkpoint(tmp_path / "toy.safetensors")[1], read_checkpoint(run / "checkpoint.safetensors")[1]
+    assert ours.keys() == trained.keys() and all(ours[k].dtype == trained[k].dtype for k in ours)  # stored as trained
+    card = json.loads((tmp_path / "toy.json").read_text())
+    for row in card["evaluation"]["sequences"].values():
+        for key in ("iou", "cd_l1", "cd_l2"):
+            assert np.isclose(row["keep_my_mesh"][key], row["blob_skinning"][key], rtol=1e-5, atol=0), key
+    assert "--tracker iterations=0" in card["command"]
+    assert "this model's own options: `iterations=0`" in (tmp_path / "toy.md").read_text()
+    assert Rigger.load(shipped / "toy.safetensors").tracker_options == {}  # shipped without: the defaults
+
+
 def test_card_only_writes_the_card_again_from_its_files_with_its_notes(shipped, tmp_path, monkeypatch, capsys):
     import shutil
 

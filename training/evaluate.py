@@ -161,16 +161,17 @@ def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max
 
 
 def card_test_clips(model: str, rigger: Rigger, max_targets: int | None = None, limit: int | None = None,
-                    clips: Sequence[str] | None = None) -> tuple[list[EvalSequence], int]:
+                    clips: Sequence[str] | None = None, split: str = "test") -> tuple[list[EvalSequence], int]:
     """The test clips a model's card reports (its first ``limit``; those whose name contains one
     of ``clips``) and the targets a clip: ``max_targets``, else the bundled card's, else 6. For
-    the benchmarks that compare variants on a card's split. -> (sequences, max_targets)"""
+    the benchmarks that compare variants on a card's split; ``split`` "val": the run's validation
+    clips instead, to choose a variant by before the test split confirms it. -> (sequences, max_targets)"""
     from canor_core.inference import MODELS_DIR
 
     if max_targets is None:
         card = MODELS_DIR / f"{model}.json"
         max_targets = json.loads(card.read_text())["max_targets"] if card.exists() else 6
-    sequences = run_test_sequences(rigger.metadata["train_config"], log=lambda *_: None, limit=limit)
+    sequences = run_test_sequences(rigger.metadata["train_config"], log=lambda *_: None, limit=limit, split=split)
     if clips:
         sequences = [s for s in sequences if any(c in s.name for c in clips)]
     return sequences, max_targets

@@ -41,8 +41,9 @@ import numpy as np
 import torch
 
 from canor_core import CanorConfig, Rigger
+from canor_core.checkpoint import read_checkpoint, write_checkpoint
 from canor_core.errors import CanorError
-from canor_core.inference import MODELS_DIR, Normalization
+from canor_core.inference import MODELS_DIR, Normalization, tracker_options
 
 from .evaluate import (
     METHOD_NAMES,
@@ -345,6 +346,10 @@ It continues earlier runs (warm start, `init_from`; {steps} steps in all). They 
     keep = keep_paragraph(result)
     if keep:
         protocol_lines += f"\n\n{keep}"
+    if meta.get("tracker"):
+        options = ", ".join(f"`{k}={json.dumps(v)}`" for k, v in meta["tracker"].items())
+        protocol_lines += (f"\n\nKeep my mesh, here and in the add-on, is the tracker with this model's own options: "
+                           f"{options} (the checkpoint's metadata \"tracker\", set by `--tracker`).")
     text = f"""# CANOR model card: `{name}`
 
 Load it with `canor_core.load("{name}")` (or pick it in the add-on's model list).
@@ -420,6 +425,7 @@ def publish_card(models_dir: Path, name: str, rigger: Rigger, numbers: dict, his
     meta["data"] = {**meta["data"], "test": numbers["test_split"]}
     meta["parameters"] = f"{rigger.model.num_parameters():,}"
     meta["model_config"] = rigger.cfg.to_dict()
+    meta["tracker"] = rigger.tracker_options
     chain = training_chain(rigger.metadata, history)
     trained_on = meta.get("hardware") or numbers.get("trained_on") or "hardware not recorded"
     path = models_dir / f"{name}.md"
@@ -446,17 +452,21 @@ def published_evaluation(models_dir: Path, name: str, weights_sha256: str, seque
 
 
 def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_targets: int | None = 6,
-         resolution: int = 128, log=print, reuse_evaluation: bool = False, notes_dir: Path | None = None) -> dict:
+         resolution: int = 128, log=print, reuse_evaluation: bool = False, notes_dir: Path | None = None,
+         tracker: dict | None = None) -> dict:
     """Train (or resume), evaluate, and publish ``name`` into ``models_dir``. -> the card's numbers
     ``reuse_evaluation``: keep the published card's evaluation when it measured the same
     weights on the same split (blob skinning, keep my mesh and blob sanity are measured again
-    and the card rewritten)."""
+    and the card rewritten). ``tracker``: the model's own keep-my-mesh options (``SurfaceTracker``'s,
+    chosen on its validation split), written into the published checkpoint's metadata, where the
+    add-on reads them; the card measures keep my mesh with them."""
     t0 = time.perf_counter()
     summary = train(cfg, log=log)
     if summary["step"] != cfg.steps:
         raise RuntimeError(f"training stopped at step {summary['step']} of {cfg.steps}")
     ckpt = Path(cfg.out_dir) / "checkpoint.safetensors"
     rigger = Rigger.load(ckpt)
+    rigger.tracker_options = tracker_options(tracker, "the tracker options")
     sequences = run_test_sequences(cfg.to_dict(), log=log)
     result = (published_evaluation(models_dir, name, summary["weights_sha256"], sequences, max_targets, resolution,
                                    protocol(rigger, max_targets, resolution))
@@ -480,7 +490,12 @@ def ship(name: str, cfg: TrainConfig, command: str, models_dir: Path, max_target
     chain = training_chain(rigger.metadata, summary["history"])
     train_minutes = sum(h.get("wall_s", 0.0) for run in chain for h in run["history"]) / 60
     models_dir.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(ckpt, models_dir / f"{name}.safetensors")
+    if rigger.tracker_options:  # the weights as trained, with the model's tracker options beside them
+        document, tensors = read_checkpoint(ckpt)
+        write_checkpoint(models_dir / f"{name}.safetensors", document | {
+            "metadata": document["metadata"] | {"tracker": rigger.tracker_options}}, tensors)
+    else:
+        shutil.copyfile(ckpt, models_dir / f"{name}.safetensors")
     # A sample the model never saw for demos and the add-on's users: the first test source,
     # of an identity held out whole when the run has one.
     unseen = [s for s in sequences if s.name.split("/")[0] in set(cfg.test_identities)]
@@ -588,12 +603,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--card-only", action="store_true",
                         help="write the published model's card again from its files and its notes "
                              "(docs/cards/<name>.md), measuring nothing; takes no training or evaluation options")
+    parser.add_argument("--tracker", action="append", default=[], metavar="KEY=VALUE",
+                        help="one of the model's own keep-my-mesh options (SurfaceTracker's, e.g. strain_floor=0.05), "
+                             "stored in the published checkpoint; repeat for more")
     parser.add_argument("overrides", nargs="*", help="key=value TrainConfig overrides")
     args = parser.parse_intermixed_args(argv)
     if args.card_only:
         given = [flag for flag, value in (("--preset", args.preset), ("--config", args.config),
                                           ("--max-targets", args.max_targets), ("--resolution", args.resolution),
-                                          ("--reuse-evaluation", args.reuse_evaluation or None))
+                                          ("--reuse-evaluation", args.reuse_evaluation or None),
+                                          ("--tracker", args.tracker or None))
                  if value is not None] + args.overrides
         if given:
             print(f"error: --card-only writes the published card again, measuring nothing: it takes no "
@@ -610,13 +629,14 @@ def main(argv: list[str] | None = None) -> int:
     args.resolution = 128 if args.resolution is None else args.resolution
     try:
         cfg = build_config(args.preset, args.config, parse_overrides(args.overrides))
-    except (ValueError, TypeError, OSError) as exc:
+        tracker = tracker_options(parse_overrides(args.tracker), "--tracker options")
+    except (ValueError, TypeError, OSError, CanorError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     command = "python -m training.ship " + shlex.join(recorded_args(argv))  # as made
     try:
         ship(args.name, cfg, command, Path(args.models_dir), args.max_targets, args.resolution,
-             reuse_evaluation=args.reuse_evaluation)
+             reuse_evaluation=args.reuse_evaluation, tracker=tracker)
     except CanorError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
