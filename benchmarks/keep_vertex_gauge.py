@@ -10,7 +10,8 @@ measured for both. Prints, per clip, the mean change (keep my mesh minus skinnin
 normalized units; negative: the correction brought the mesh closer), and per quantity the
 tracker knows at a vertex (its rest error, the raw and the residual pull, the blobs' spread, how
 far the blobs moved it, the decoded logit and gradient norm at the skinned vertex, the
-correction's length, the change of strain it makes: ``SurfaceTracker.strain_tolerance``), the
+correction's length, the change of strain it makes: ``SurfaceTracker.strain_tolerance``, the
+mesh's local thickness at the vertex at rest: ``local_thickness``), the
 mean change in each fifth of the corrected vertices. A quantity that
 could gate the correction has fifths of opposite sign on every clip alike. ``--by-blob``: the
 mean change per blob instead (vertices by the blob whose kernel leads them at rest), and per blob
@@ -31,11 +32,12 @@ from scipy.spatial import cKDTree
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
-from canor_core.deform import SurfaceTracker, _blob_motions, blend_spread  # noqa: E402
+from canor_core.deform import SurfaceTracker, _blob_motions, blend_spread, local_thickness  # noqa: E402
 from canor_core.inference import Normalization, surface_samples  # noqa: E402
 from training.evaluate import card_test_clips, target_frames  # noqa: E402
 
-QUANTITIES = ("rest_err", "raw", "resid", "spread", "moved", "logit", "grad", "corr", "strain")
+QUANTITIES = ("rest_err", "raw", "resid", "spread", "moved", "logit", "grad", "corr", "strain", "thick")
+
 
 
 def clip_rows(rigger: Rigger, seq, max_targets: int) -> dict[str, np.ndarray]:
@@ -49,6 +51,7 @@ def clip_rows(rigger: Rigger, seq, max_targets: int) -> dict[str, np.ndarray]:
     with torch.no_grad():
         probe.set_rest_field(rigger.field(rigger._decode(rig, rigger.posed_blobs(rig, None), 1)))
     first = np.unique(probe.copies, return_index=True)[1]  # a vertex of each welded point
+    thick = local_thickness(probe.points.numpy(), probe.faces.numpy())[probe.copies]  # at rest, welded
     rows = []
     for t in target_frames(len(seq.frames), max_targets):
         target = seq.frames[t]
@@ -77,7 +80,7 @@ def clip_rows(rigger: Rigger, seq, max_targets: int) -> dict[str, np.ndarray]:
                      "grad": grad.norm(dim=-1).numpy()[c], "corr": np.linalg.norm(kept - skinned, axis=1),
                      "strain": (probe._strain(torch.as_tensor(kept[first], dtype=torch.float32))
                                 - probe._strain(p)).numpy()[c],
-                     "d_skin": truth.query(skinned)[0], "d_keep": truth.query(kept)[0]})
+                     "thick": thick, "d_skin": truth.query(skinned)[0], "d_keep": truth.query(kept)[0]})
     return {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
 
 

@@ -20,8 +20,10 @@ from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse
+import scipy.spatial
 import torch
 import torch.nn.functional as F
+import trimesh
 
 from .blobs import Blobs
 from .geometry import quaternion_to_matrix
@@ -180,6 +182,20 @@ def weld_vertices(vertices: np.ndarray, tolerance: float) -> tuple[np.ndarray, n
     return rank[copies.reshape(-1)].astype(np.int64), vertices[first[order]]
 
 
+def local_thickness(vertices: np.ndarray, faces: np.ndarray, reach: float = 0.05, k: int = 256) -> np.ndarray:
+    """Per vertex, a mesh's local thickness up to ``reach``: the distance to the nearest surface
+    sample whose face turns away from the vertex's normal by more than 120° (the other side of a
+    thin part) among its ``k`` nearest, ``reach`` where none does (a part thicker than that). The
+    samples are as dense as that needs: ``k`` of them within ``reach`` of a point.
+    Shapes: vertices (V, 3), faces (F, 3) -> (V,)"""
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    n = int(np.clip(k * mesh.area / (np.pi * reach**2), 4 * k, 1_000_000))
+    points, on = trimesh.sample.sample_surface(mesh, n, seed=0)
+    d, i = scipy.spatial.cKDTree(points).query(mesh.vertices, k=k, distance_upper_bound=reach)
+    facing = (mesh.face_normals[on[np.minimum(i, n - 1)]] * mesh.vertex_normals[:, None]).sum(-1) < -0.5
+    return np.where(facing & np.isfinite(d), d, reach).min(1)
+
+
 class SurfaceTracker:
     """Re-poses one mesh, frame after frame, onto a decoded surface.
 
@@ -207,6 +223,11 @@ class SurfaceTracker:
     rigidly, or an idle pose, is where skinning is exact up to the blobs' motion, and what the
     decoder changes there is its own error. Full from ``strain_floor``.
 
+    ``thin_floor`` (off by default; being measured): the pull is faded on parts of the mesh thinner
+    than this (``local_thickness`` at rest, normalized units), by their thickness over it: an
+    ear, an antler, a tail tip is thinner than the decoder's field resolves, and on every clip
+    measured its thinnest vertices were where the pull moved the mesh away from the true surface.
+
     ``gate``: a trust of its own, ``gate(field, skinned points (S, 3)) -> (S,)`` in [0, 1], scales
     each queried point's pull (e.g. a learned one, ``benchmarks/learned_gate.py``).
 
@@ -224,6 +245,7 @@ class SurfaceTracker:
                  spread: int = 3, motion_scale: float = 0.05, chunk: int = 32768, weld: float = 1e-6,
                  rest_tolerance: float | None = 0.04, blend_tolerance: float | None = None,
                  strain_tolerance: float | None = None, strain_floor: float | None = None,
+                 thin_floor: float | None = None,
                  gate: Callable[[Callable[[torch.Tensor], torch.Tensor], torch.Tensor], torch.Tensor] | None = None):
         self.rest = rest.detach().to("cpu")
         vertices = np.asarray(rest_vertices, np.float64)
@@ -256,6 +278,13 @@ class SurfaceTracker:
         if strain_floor is not None and not strain_floor > 0:
             raise ValueError(f"strain_floor must be positive or None (no floor); got {strain_floor!r}")
         self.strain_floor = strain_floor
+        if thin_floor is not None and not thin_floor > 0:
+            raise ValueError(f"thin_floor must be positive or None (no fading); got {thin_floor!r}")
+        self.thin_floor = thin_floor
+        self.thickness = None  # (W,) the rest mesh's local thickness, for ``thin_floor``
+        if thin_floor is not None and self.faces is not None and len(self.faces):
+            self.thickness = torch.as_tensor(local_thickness(welded, self.faces.numpy(), max(0.05, 2 * thin_floor)),
+                                             dtype=torch.float32)
         self.edges = self.rest_lengths = None  # (E, 2) welded edges and their rest lengths (E,), for the gate
         if (strain_tolerance is not None or strain_floor is not None) and self.faces is not None and len(self.faces):
             f = self.faces
@@ -405,6 +434,9 @@ class SurfaceTracker:
                 worse = (self._strain(p + correction) - skinned).clamp(min=0.0)
                 allowed = (self.strain_tolerance * skinned).clamp_min(1e-6)
                 correction = correction * (1.0 - worse / allowed).clamp(min=0.0)[:, None]
+            if self.thickness is not None:
+                # Not on parts thinner than ``thin_floor``: the decoded surface misses them.
+                correction = correction * (self.thickness / self.thin_floor).clamp(max=1.0)[:, None]
             if self.strain_floor is not None and self.edges is not None:
                 # Only where skinning bent the mesh (a joint): where it kept the edges, it is exact.
                 bent = torch.from_numpy(np.ascontiguousarray(self._smooth(self._strain(p).numpy(), self.smoothing)))

@@ -441,7 +441,7 @@ def resolve_device(device: str | torch.device) -> torch.device:
 
 # What a checkpoint may set of keep my mesh's tracker (``SurfaceTracker``'s numeric options).
 TRACKER_OPTIONS = ("iterations", "max_step", "smoothing", "max_queries", "spread", "motion_scale", "weld",
-                   "rest_tolerance", "blend_tolerance", "strain_tolerance", "strain_floor")
+                   "rest_tolerance", "blend_tolerance", "strain_tolerance", "strain_floor", "thin_floor")
 
 
 def tracker_options(options: Any, source: str = "the checkpoint's tracker options") -> dict[str, Any]:

@@ -6,7 +6,7 @@ import torch
 import trimesh
 
 from canor_core import Blobs, InputError, Rigger, bundled_models, save_checkpoint
-from canor_core.deform import SurfaceTracker, blend_spread, blob_skinning, skinning_weights
+from canor_core.deform import SurfaceTracker, blend_spread, blob_skinning, local_thickness, skinning_weights
 from canor_core.inference import resolve_model
 from training.toy import toy_pose_mesh
 
@@ -219,6 +219,40 @@ def test_strain_floor_keeps_skinning_where_it_kept_the_edges():
     assert np.allclose(moved[0.01][joint], moved[None][joint], atol=1e-5)  # strained past the floor: tracked
     no_faces = SurfaceTracker(rod.vertices, None, rest, iterations=2, smoothing=0, strain_floor=0.01)(bent, field)
     assert (np.linalg.norm(no_faces - skinned, axis=1)[ends] > 0.008).all()  # no edges: no floor
+
+
+def test_thin_floor_keeps_skinning_on_parts_thinner_than_the_floor():
+    """``local_thickness`` reads a thin disk as thin and a ball as thick (past its reach); with
+    ``thin_floor`` the pull is faded on the disk by its thickness over the floor (the decoded
+    surface misses parts that thin) and kept whole on the ball."""
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.2)
+    ball.apply_translation((-0.3, 0.0, 0.0))
+    disk = trimesh.creation.icosphere(subdivisions=3, radius=1.0)
+    disk.apply_scale((0.25, 0.25, 0.005))
+    disk.apply_translation((0.3, 0.0, 0.0))
+    mesh = trimesh.util.concatenate([ball, disk])
+    on_ball = np.arange(len(mesh.vertices)) < len(ball.vertices)
+    flat = ~on_ball & (np.linalg.norm(mesh.vertices[:, :2] - (0.3, 0.0), axis=1) < 0.2)  # not the disk's rim
+    thick = local_thickness(mesh.vertices, mesh.faces, reach=0.08)  # the tracker's reach at a floor of 0.04
+    assert np.all(thick[on_ball] == 0.08) and np.all(thick[flat] < 0.02)
+    rest = one_blob(s=0.5)
+
+    def field(p):  # both parts 0.01 thicker on every side
+        ball_in = 0.21 - (p - torch.tensor([-0.3, 0.0, 0.0])).norm(dim=-1)
+        return 20.0 * torch.where(p[:, 0] < 0, ball_in, 0.015 - p[:, 2].abs())
+
+    for bad in (0.0, -0.01):
+        with pytest.raises(ValueError, match="thin_floor"):
+            SurfaceTracker(mesh.vertices, mesh.faces, rest, thin_floor=bad)
+    moved = {}
+    for floor in (None, 0.04):
+        track = SurfaceTracker(mesh.vertices, mesh.faces, rest, iterations=2, smoothing=0, thin_floor=floor,
+                               strain_tolerance=None)
+        moved[floor] = np.linalg.norm(track(rest, field) - mesh.vertices, axis=1)
+    assert (moved[None][on_ball | flat] > 0.008).all()  # no floor: both parts follow the field
+    assert np.allclose(moved[0.04][on_ball], moved[None][on_ball], atol=1e-6)  # thick: tracked
+    assert (moved[0.04][flat] <= moved[None][flat] * thick[flat] / 0.04 + 1e-6).all()  # thin: faded
+    assert (moved[0.04][flat] < 0.5 * moved[None][flat]).all()
 
 
 def test_fold_guard_falls_back_to_skinning_only_where_the_correction_folds():
