@@ -265,22 +265,13 @@ class SurfaceTracker:
         self.averaging = _edge_averaging(len(self.points), None if self.faces is None else self.faces.numpy())
         self.iterations, self.max_step, self.chunk = iterations, max_step, chunk
         self.smoothing, self.spread, self.motion_scale = smoothing, spread, motion_scale
-        if rest_tolerance is not None and not rest_tolerance > 0:
-            raise ValueError(f"rest_tolerance must be positive or None (no fading); got {rest_tolerance!r}")
-        self.rest_tolerance = rest_tolerance
-        if blend_tolerance is not None and not blend_tolerance > 0:
-            raise ValueError(f"blend_tolerance must be positive or None (no gate); got {blend_tolerance!r}")
-        self.blend_tolerance = blend_tolerance
-        self.gate = gate
-        if strain_tolerance is not None and not strain_tolerance > 0:
-            raise ValueError(f"strain_tolerance must be positive or None (no gate); got {strain_tolerance!r}")
-        self.strain_tolerance = strain_tolerance
-        if strain_floor is not None and not strain_floor > 0:
-            raise ValueError(f"strain_floor must be positive or None (no floor); got {strain_floor!r}")
-        self.strain_floor = strain_floor
-        if thin_floor is not None and not thin_floor > 0:
-            raise ValueError(f"thin_floor must be positive or None (no fading); got {thin_floor!r}")
-        self.thin_floor = thin_floor
+        for name, value in (("rest_tolerance", rest_tolerance), ("blend_tolerance", blend_tolerance),
+                            ("strain_tolerance", strain_tolerance), ("strain_floor", strain_floor),
+                            ("thin_floor", thin_floor)):
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be positive or None (off); got {value!r}")
+        self.rest_tolerance, self.blend_tolerance, self.gate = rest_tolerance, blend_tolerance, gate
+        self.strain_tolerance, self.strain_floor, self.thin_floor = strain_tolerance, strain_floor, thin_floor
         self.thickness = None  # (W,) the rest mesh's local thickness, for ``thin_floor``
         if thin_floor is not None and self.faces is not None and len(self.faces):
             self.thickness = torch.as_tensor(local_thickness(welded, self.faces.numpy(), max(0.05, 2 * thin_floor)),

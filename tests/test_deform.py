@@ -159,10 +159,10 @@ def test_blend_spread_is_zero_where_the_blobs_agree_and_grows_at_a_joint():
     assert spread[0] < 1e-4 and spread[2] < 1e-4  # each end follows one blob
 
 
-def test_blend_gate_keeps_skinning_where_one_blob_carries_the_mesh():
-    """With ``blend_tolerance`` the decoder's pull is applied where skinning blends blobs
-    that disagree (the joint of a bent rod) and not where one blob carries the mesh rigidly
-    (its two ends): there skinning is exact up to the blob's motion."""
+def bent_rod_moves(option: str, value: float) -> tuple[dict, np.ndarray, np.ndarray]:
+    """A rod along x skinned by two blobs, the right one lifted 0.1 (the middle is a joint), and a
+    field of the bent rod 0.02 thicker: how far the tracker moves each vertex from skinning, with
+    ``option`` off (None) and at ``value``; and the side vertices at its two ends and at the joint."""
     rod = trimesh.creation.cylinder(radius=0.1, height=0.8, sections=24,
                                     transform=trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
     rod = rod.subdivide().subdivide()
@@ -173,18 +173,26 @@ def test_blend_gate_keeps_skinning_where_one_blob_carries_the_mesh():
         return 20.0 * (0.12 - torch.stack([p[:, 1], p[:, 2] - lift], -1).norm(dim=-1))
 
     for bad in (0.0, -0.01):
-        with pytest.raises(ValueError, match="blend_tolerance"):
-            SurfaceTracker(rod.vertices, rod.faces, rest, blend_tolerance=bad)
+        with pytest.raises(ValueError, match=option):
+            SurfaceTracker(rod.vertices, rod.faces, rest, **{option: bad})
     skinned = blob_skinning(rod.vertices, rest, bent)
     moved = {}
-    for tol in (None, 0.02):
-        track = SurfaceTracker(rod.vertices, rod.faces, rest, iterations=2, smoothing=0, blend_tolerance=tol,
-                               strain_tolerance=None)
-        moved[tol] = np.linalg.norm(track(bent, field) - skinned, axis=1)
+    for v in (None, value):
+        track = SurfaceTracker(rod.vertices, rod.faces, rest, iterations=2, smoothing=0, strain_tolerance=None,
+                               **{option: v})
+        moved[v] = np.linalg.norm(track(bent, field) - skinned, axis=1)
     side = np.linalg.norm(rod.vertices[:, 1:], axis=1) > 0.099  # not the end caps
     ends, joint = side & (np.abs(rod.vertices[:, 0]) > 0.35), side & (np.abs(rod.vertices[:, 0]) < 0.03)
     assert ends.sum() > 20 and joint.sum() > 20
     assert (moved[None][ends | joint] > 0.008).all()  # ungated, the whole rod thickens
+    return moved, ends, joint
+
+
+def test_blend_gate_keeps_skinning_where_one_blob_carries_the_mesh():
+    """With ``blend_tolerance`` the decoder's pull is applied where skinning blends blobs
+    that disagree (the joint of a bent rod) and not where one blob carries the mesh rigidly
+    (its two ends): there skinning is exact up to the blob's motion."""
+    moved, ends, joint = bent_rod_moves("blend_tolerance", 0.02)
     assert moved[0.02][ends].max() < 1e-3  # gated, they stay skinned
     assert np.allclose(moved[0.02][joint], moved[None][joint], atol=1e-4)  # the joint is tracked as before
 
@@ -192,33 +200,19 @@ def test_blend_gate_keeps_skinning_where_one_blob_carries_the_mesh():
 def test_strain_floor_keeps_skinning_where_it_kept_the_edges():
     """With ``strain_floor`` the decoder's pull is applied only where skinning strained the mesh:
     at the joint of a bent rod (its edges 2 % off their rest lengths), not at its ends, which one
-    blob carries rigidly (every edge its rest length)."""
-    rod = trimesh.creation.cylinder(radius=0.1, height=0.8, sections=24,
-                                    transform=trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
-    rod = rod.subdivide().subdivide()
-    rest, bent = two_blobs(), two_blobs(right_shift=(0.0, 0.0, 0.1))
-
-    def field(p):  # the bent rod 0.02 thicker: it pulls every vertex out by 0.02
-        lift = 0.1 * skinning_weights(torch.nn.functional.pad(p[:, :1], (0, 2)), rest)[:, 1]
-        return 20.0 * (0.12 - torch.stack([p[:, 1], p[:, 2] - lift], -1).norm(dim=-1))
-
-    for bad in (0.0, -0.01):
-        with pytest.raises(ValueError, match="strain_floor"):
-            SurfaceTracker(rod.vertices, rod.faces, rest, strain_floor=bad)
-    skinned = blob_skinning(rod.vertices, rest, bent)
-    moved = {}
-    for floor in (None, 0.01):
-        track = SurfaceTracker(rod.vertices, rod.faces, rest, iterations=2, smoothing=0, strain_floor=floor,
-                               strain_tolerance=None)
-        moved[floor] = np.linalg.norm(track(bent, field) - skinned, axis=1)
-    side = np.linalg.norm(rod.vertices[:, 1:], axis=1) > 0.099  # not the end caps
-    ends, joint = side & (np.abs(rod.vertices[:, 0]) > 0.35), side & (np.abs(rod.vertices[:, 0]) < 0.03)
-    assert ends.sum() > 20 and joint.sum() > 20
-    assert (moved[None][ends | joint] > 0.008).all()  # no floor: the whole rod thickens
+    blob carries rigidly (every edge its rest length). A mesh without faces has no edges: no floor."""
+    moved, ends, joint = bent_rod_moves("strain_floor", 0.01)
     assert moved[0.01][ends].max() < 1e-4  # rigid: skinning kept
     assert np.allclose(moved[0.01][joint], moved[None][joint], atol=1e-5)  # strained past the floor: tracked
-    no_faces = SurfaceTracker(rod.vertices, None, rest, iterations=2, smoothing=0, strain_floor=0.01)(bent, field)
-    assert (np.linalg.norm(no_faces - skinned, axis=1)[ends] > 0.008).all()  # no edges: no floor
+    rest, bent = two_blobs(), two_blobs(right_shift=(0.0, 0.0, 0.1))
+    points = np.array([[-0.4, 0.1, 0.0], [0.4, 0.1, 0.0]])
+
+    def field(p):  # a rod of radius 0.12 along x
+        return 20.0 * (0.12 - p[:, 1:].norm(dim=-1))
+
+    off, on = (SurfaceTracker(points, None, rest, iterations=2, smoothing=0, strain_tolerance=None,
+                              strain_floor=f)(bent, field) for f in (None, 0.01))
+    assert np.allclose(on, off) and not np.allclose(on, blob_skinning(points, rest, bent), atol=1e-3)
 
 
 def test_thin_floor_keeps_skinning_on_parts_thinner_than_the_floor():
