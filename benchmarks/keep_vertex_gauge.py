@@ -39,7 +39,6 @@ from training.evaluate import card_test_clips, target_frames  # noqa: E402
 QUANTITIES = ("rest_err", "raw", "resid", "spread", "moved", "logit", "grad", "corr", "strain", "thick")
 
 
-
 def clip_rows(rigger: Rigger, seq, max_targets: int) -> dict[str, np.ndarray]:
     """Per vertex and target (concatenated): the quantities and both distances to the truth."""
     src = seq.frames[0]

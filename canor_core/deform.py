@@ -225,8 +225,9 @@ class SurfaceTracker:
 
     ``thin_floor`` (off by default; being measured): the pull is faded on parts of the mesh thinner
     than this (``local_thickness`` at rest, normalized units), by their thickness over it: an
-    ear, an antler, a tail tip is thinner than the decoder's field resolves, and on every clip
-    measured its thinnest vertices were where the pull moved the mesh away from the true surface.
+    ear, an antler, a tail tip is thinner than the decoder's field resolves, and on each of six
+    animals clips gauged its thinnest vertices were where the pull moved the mesh away from the
+    true surface.
 
     ``gate``: a trust of its own, ``gate(field, skinned points (S, 3)) -> (S,)`` in [0, 1], scales
     each queried point's pull (e.g. a learned one, ``benchmarks/learned_gate.py``).
@@ -272,10 +273,10 @@ class SurfaceTracker:
                 raise ValueError(f"{name} must be positive or None (off); got {value!r}")
         self.rest_tolerance, self.blend_tolerance, self.gate = rest_tolerance, blend_tolerance, gate
         self.strain_tolerance, self.strain_floor, self.thin_floor = strain_tolerance, strain_floor, thin_floor
-        self.thickness = None  # (W,) the rest mesh's local thickness, for ``thin_floor``
+        self.thin_trust = None  # (W, 1) the pull's scale on thin parts (``thin_floor``), from the rest mesh
         if thin_floor is not None and self.faces is not None and len(self.faces):
-            self.thickness = torch.as_tensor(local_thickness(welded, self.faces.numpy(), max(0.05, 2 * thin_floor)),
-                                             dtype=torch.float32)
+            thickness = local_thickness(welded, self.faces.numpy(), max(0.05, 2 * thin_floor))
+            self.thin_trust = torch.as_tensor(np.minimum(thickness / thin_floor, 1.0), dtype=torch.float32)[:, None]
         self.edges = self.rest_lengths = None  # (E, 2) welded edges and their rest lengths (E,), for the gate
         if (strain_tolerance is not None or strain_floor is not None) and self.faces is not None and len(self.faces):
             f = self.faces
@@ -416,21 +417,20 @@ class SurfaceTracker:
                 # shape, and what the decoder changes there is its own noise.
                 moved = (p - self.points).norm(dim=-1, keepdim=True)  # (V, 1)
                 correction = correction * (moved / self.motion_scale).clamp(max=1.0)
-            if self.strain_tolerance is not None and self.edges is not None:
+            skinned = None if self.edges is None else self._strain(p)  # (W,) skinning's own strain
+            if self.strain_tolerance is not None and skinned is not None:
                 # Trusted where it brings the mesh's edges back toward their rest lengths (what
                 # skinning loses at a joint); faded where it stretches or shrinks them more than
                 # skinning did, to nothing where it adds ``strain_tolerance`` times skinning's own
                 # strain: where skinning kept the edges, the decoder's change is its own error.
-                skinned = self._strain(p)  # (W,)
                 worse = (self._strain(p + correction) - skinned).clamp(min=0.0)
                 allowed = (self.strain_tolerance * skinned).clamp_min(1e-6)
                 correction = correction * (1.0 - worse / allowed).clamp(min=0.0)[:, None]
-            if self.thickness is not None:
-                # Not on parts thinner than ``thin_floor``: the decoded surface misses them.
-                correction = correction * (self.thickness / self.thin_floor).clamp(max=1.0)[:, None]
-            if self.strain_floor is not None and self.edges is not None:
+            if self.thin_trust is not None:  # not on parts thinner than the decoded surface resolves
+                correction = correction * self.thin_trust
+            if self.strain_floor is not None and skinned is not None:
                 # Only where skinning bent the mesh (a joint): where it kept the edges, it is exact.
-                bent = torch.from_numpy(np.ascontiguousarray(self._smooth(self._strain(p).numpy(), self.smoothing)))
+                bent = torch.from_numpy(np.ascontiguousarray(self._smooth(skinned.numpy(), self.smoothing)))
                 correction = correction * (bent / self.strain_floor).clamp(max=1.0)[:, None]
             p = p + self._unfold(p, correction)
         return self._unweld(p)

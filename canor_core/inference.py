@@ -10,6 +10,7 @@ each rig.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -439,9 +440,10 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return device
 
 
-# What a checkpoint may set of keep my mesh's tracker (``SurfaceTracker``'s numeric options).
-TRACKER_OPTIONS = ("iterations", "max_step", "smoothing", "max_queries", "spread", "motion_scale", "weld",
-                   "rest_tolerance", "blend_tolerance", "strain_tolerance", "strain_floor", "thin_floor")
+# What a checkpoint may set of keep my mesh's tracker: ``SurfaceTracker``'s numeric options (not
+# the mesh, the rig, the model's kernel or a callable gate).
+TRACKER_OPTIONS = tuple(name for name in inspect.signature(SurfaceTracker).parameters
+                        if name not in ("rest_vertices", "faces", "rest", "c", "gate"))
 
 
 def tracker_options(options: Any, source: str = "the checkpoint's tracker options") -> dict[str, Any]:
@@ -514,13 +516,12 @@ class Rigger:
         path = resolve_model(path)
         device = resolve_device(device)
         model, metadata = load_checkpoint(path, device)
-        try:
-            tracker_options(metadata.get("tracker"))
-        except CheckpointError as exc:
-            raise CheckpointError(f"{path}: {exc}") from None
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        return cls(model, metadata, model_id=digest, device=device, support=support, draws=draws, turns=turns,
-                   field_draws=field_draws)
+        try:
+            return cls(model, metadata, model_id=digest, device=device, support=support, draws=draws, turns=turns,
+                       field_draws=field_draws)
+        except CheckpointError as exc:  # its tracker options (the only checkpoint error the constructor raises)
+            raise CheckpointError(f"{path}: {exc}") from None
 
     @torch.no_grad()
     def rig(self, shape: ShapeInput, seed: int = 0) -> Rig:
