@@ -210,12 +210,13 @@ class SurfaceTracker:
     vertex: the pull fades with the rest pull's length, to nothing at ``rest_tolerance``
     (normalized units; the default is the reach of two steps of 0.02; None: no fading).
 
-    ``strain_tolerance`` (relative; off by default until every card is measured with it, 1.0 is
-    the value measured): the pull is trusted where it brings the mesh's edges back
-    toward their rest lengths and faded where it changes them more than skinning did, to nothing
-    where it adds that many times skinning's own strain at a vertex (the mean of |length / rest
-    length - 1| over its edges). It keeps what the decoder restores at a joint and drops its
-    error where skinning already kept the mesh's shape (``docs/experiments/2026-12-14-keep-my-mesh.md``).
+    ``strain_tolerance`` (relative; off by default, a model's own options may set it: 1.0 is the
+    value measured, which every bundled model but ``quadruped`` ships): the pull is trusted
+    where it brings the mesh's edges back toward their rest lengths and faded where it changes
+    them more than skinning did, to nothing where it adds that many times skinning's own strain
+    at a vertex (the mean of |length / rest length - 1| over its edges). It keeps what the
+    decoder restores at a joint and drops its error where skinning already kept the mesh's shape
+    (``docs/experiments/2026-12-14-keep-my-mesh.md``).
 
     ``strain_floor`` (off by default; 0.05 is the value measured): the pull is trusted only where
     skinning bent the mesh. It is faded by skinning's own strain at a vertex (smoothed over its
@@ -223,7 +224,8 @@ class SurfaceTracker:
     rigidly, or an idle pose, is where skinning is exact up to the blobs' motion, and what the
     decoder changes there is its own error. Full from ``strain_floor``.
 
-    ``thin_floor`` (off by default; being measured): the pull is faded on parts of the mesh thinner
+    ``thin_floor`` (off by default, a model's own options may set it: 0.03, with the strain gate,
+    in ``characters``, ``animals`` and ``laptop``): the pull is faded on parts of the mesh thinner
     than this (``local_thickness`` at rest, normalized units), by their thickness over it: an
     ear, an antler, a tail tip is thinner than the decoder's field resolves, and on each of six
     animals clips gauged its thinnest vertices were where the pull moved the mesh away from the

@@ -449,7 +449,8 @@ TRACKER_OPTIONS = tuple(name for name in inspect.signature(SurfaceTracker).param
 def tracker_options(options: Any, source: str = "the checkpoint's tracker options") -> dict[str, Any]:
     """A checkpoint's "tracker" metadata, checked: a JSON object of ``TRACKER_OPTIONS`` with
     numbers (or null, for the options that can be off). None: no options of its own.
-    ``source`` names them in an error."""
+    ``source`` names them in an error. -> the options in sorted order, as a checkpoint's JSON
+    header stores them (so a card written when shipping names them as one written from the file)."""
     if options is None:
         return {}
     if not isinstance(options, dict):
@@ -466,7 +467,7 @@ def tracker_options(options: Any, source: str = "the checkpoint's tracker option
         SurfaceTracker(np.zeros((1, 3)), None, one, **options)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{source} are invalid: {exc}") from None
-    return dict(options)
+    return dict(sorted(options.items()))
 
 
 class Rigger:

@@ -134,15 +134,51 @@ def test_skin_parts_name_the_dominant_bone_of_the_nearest_weighted_vertex():
 
 def test_a_runs_validation_split_is_built_like_its_test_split_from_other_identities():
     """run_test_sequences(split="val") gives the validation identities' sequences (to choose an
-    inference setting by), built as the test split is; nothing else is a split."""
+    inference setting by), built as the test split is; "spare" every sequence of the identities
+    past the run's, which no split of the run holds; nothing else is a split."""
     from training.evaluate import run_test_sequences
+    from training.procedural import SPARE_IDENTITIES, spare_identities, split_identities
 
     tc = {"category": "laptop", "n_identities": 5, "sequences_per_identity": 1, "max_frames": 2}
     test, val = (run_test_sequences(tc, split=s) for s in ("test", "val"))
     assert [s.name for s in test] == ["laptop/id004/seq0"] and [s.name for s in val] == ["laptop/id003/seq0"]
     assert len(val[0].frames) == 2 and val[0].frames[0].parts is not None
+    spare = run_test_sequences({**tc, "sequences_per_identity": 2}, split="spare", limit=3)
+    assert [s.name for s in spare] == ["laptop/id005/seq0", "laptop/id005/seq1", "laptop/id006/seq0"]
+    assert len(spare[0].frames) == 2 and spare[0].frames[0].parts is not None
+    everyone = {i for ids in split_identities(5).values() for i in ids}
+    assert len(spare_identities(5)) == SPARE_IDENTITIES and everyone.isdisjoint(spare_identities(5))
     with pytest.raises(ValueError, match="split"):
         run_test_sequences(tc, split="train")
+
+
+def test_a_runs_spare_split_is_the_held_out_identities_clips_that_nothing_scores(monkeypatch):
+    """split="spare": the held-out identities' clips beyond test_clips (unseen identities that
+    neither training nor the card uses, to choose an inference setting by), read from their
+    files only; a procedural run's are identities past its own (above)."""
+    import training.mesh_io
+    from training.evaluate import run_test_sequences
+    from training.mesh_io import MeshSequence
+
+    box = trimesh.creation.box()
+    frames = np.stack([box.vertices] * 2).astype(np.float32)
+    clips = {"A": {"walk": 9, "run": 8}, "B": {"walk": 7, "x": 3, "y": 5}}
+    read = []
+
+    def fake_category(folder, frame_step=1, max_frames=None, log=print, identities=None):
+        read.append(identities)
+        for who, motions in clips.items():
+            if identities is None or who in identities:
+                for what, n in motions.items():
+                    yield MeshSequence(f"{who}/{what}", who, np.repeat(frames[:1], n, 0), np.asarray(box.faces))
+
+    monkeypatch.setattr(training.mesh_io, "iter_category", fake_category)
+    tc = {"data_dir": "anywhere", "test_identities": ["B"], "test_clips": 1, "test_seen_clips": False}
+    assert [s.name for s in run_test_sequences(tc, split="test")] == ["B/walk"]
+    spare = run_test_sequences(tc, split="spare")
+    assert [s.name for s in spare] == ["B/y", "B/x"] and read == [{"B"}, {"B"}]  # longest first, B's files only
+    assert len(spare[0].frames) == 5
+    assert run_test_sequences({**tc, "test_clips": None}, split="spare") == []  # every B clip is a test clip
 
 
 def test_keep_my_mesh_is_counted_against_both_baselines_clip_by_clip():

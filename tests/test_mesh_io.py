@@ -69,13 +69,14 @@ def test_splits_hold_out_identities_and_longest_clips():
         return MeshSequence(name, name.split("/")[0], np.zeros((n, 4, 3), np.float32), np.array([[0, 1, 2]]))
     seqs = [seq("A/walk", 10), seq("A/run", 30), seq("A/idle", 20), seq("A/jump", 5), seq("B/walk", 7), seq("B/x", 3)]
     s = split_mesh_sequences(seqs, ["B"])
-    assert [x.name for x in s["test"]] == ["A/run", "B/walk", "B/x"]
+    assert [x.name for x in s["test"]] == ["A/run", "B/walk", "B/x"] and s["spare"] == []
     assert [x.name for x in s["val"]] == ["A/idle"] and [x.name for x in s["train"]] == ["A/walk", "A/jump"]
     with pytest.raises(ValueError, match="not in the data"):
         split_mesh_sequences(seqs, ["C"])
     # The paper's protocol: only unseen identities tested, their longest clips.
     s = split_mesh_sequences(seqs, ["B"], test_clips=1, seen_test=False)
-    assert [x.name for x in s["test"]] == ["B/walk"]  # B/x is used nowhere
+    assert [x.name for x in s["test"]] == ["B/walk"]  # B/x is trained and tested on nowhere: spare
+    assert [x.name for x in s["spare"]] == ["B/x"]
     assert [x.name for x in s["val"]] == ["A/run"] and [x.name for x in s["train"]] == ["A/idle", "A/walk", "A/jump"]
     with pytest.raises(ValueError, match="test identities"):
         split_mesh_sequences(seqs, [], seen_test=False)

@@ -96,8 +96,12 @@ def test_reshipping_can_keep_the_evaluation_of_the_same_weights(shipped, capsys)
 def test_a_model_ships_with_its_own_tracker_options(shipped, tmp_path, capsys):
     """``--tracker`` stores keep my mesh's options in the published checkpoint (its weights as
     trained), where the add-on's ``Rigger.tracker`` reads them, and the card measures keep my
-    mesh with them: ``iterations=0`` is blob skinning, to the number."""
+    mesh with them: ``iterations=0`` is blob skinning, to the number. The card names them in the
+    order the checkpoint stores them, so writing it again from the files gives the same card."""
+    import shutil
+
     from canor_core.checkpoint import read_checkpoint
+    from training.ship import rewrite_card
     from training.train import weights_digest
 
     run = Path(Rigger.load(shipped / "toy.safetensors").metadata["train_config"]["out_dir"])
@@ -108,9 +112,9 @@ def test_a_model_ships_with_its_own_tracker_options(shipped, tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("error: --tracker options") and err.count("\n") == 1, err
     assert not any(tmp_path.iterdir())
-    assert main([*args, "--tracker", "iterations=0"]) == 0
+    assert main([*args, "--tracker", "rest_tolerance=0.04", "--tracker", "iterations=0"]) == 0
     published = Rigger.load(tmp_path / "toy.safetensors")
-    assert published.tracker_options == {"iterations": 0}
+    assert published.tracker_options == {"iterations": 0, "rest_tolerance": 0.04}
     assert weights_digest(published.model) == weights_digest(Rigger.load(run / "checkpoint.safetensors").model)
     ours, trained = read_checkpoint(tmp_path / "toy.safetensors")[1], read_checkpoint(run / "checkpoint.safetensors")[1]
     assert ours.keys() == trained.keys() and all(ours[k].dtype == trained[k].dtype for k in ours)  # stored as trained
@@ -118,8 +122,13 @@ def test_a_model_ships_with_its_own_tracker_options(shipped, tmp_path, capsys):
     for row in card["evaluation"]["sequences"].values():
         for key in ("iou", "cd_l1", "cd_l2"):
             assert np.isclose(row["keep_my_mesh"][key], row["blob_skinning"][key], rtol=1e-5, atol=0), key
-    assert "--tracker iterations=0" in card["command"]
-    assert "this model's own options: `iterations=0`" in (tmp_path / "toy.md").read_text()
+    assert "--tracker rest_tolerance=0.04 --tracker iterations=0" in card["command"]
+    assert "this model's own options: `iterations=0`, `rest_tolerance=0.04`" in (tmp_path / "toy.md").read_text()
+    again = tmp_path / "again"
+    again.mkdir()
+    for suffix in (".safetensors", ".json"):
+        shutil.copyfile(tmp_path / f"toy{suffix}", again / f"toy{suffix}")
+    assert rewrite_card(again, "toy", log=lambda *a: None).read_text() == (tmp_path / "toy.md").read_text()
     assert Rigger.load(shipped / "toy.safetensors").tracker_options == {}  # shipped without: the defaults
 
 

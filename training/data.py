@@ -434,7 +434,8 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
                          seen_test: bool = True, need_train: bool = True,
                          val_clips: str = "longest") -> dict[str, list]:
     """Hold out whole identities for test (their ``test_clips`` longest clips, or all; the
-    rest of a held-out identity is used nowhere), and the longest clip of every other
+    rest of a held-out identity, "spare", is trained and tested on nowhere: clips of unseen
+    identities to choose an inference setting by), and the longest clip of every other
     identity (unless ``seen_test`` is off, the paper's protocol of unseen identities only);
     one clip of each remaining identity validates; the rest trains. ``val_clips`` picks that
     clip: "longest", the identity's longest left; "spread", the identities take turns over the
@@ -456,12 +457,13 @@ def split_mesh_sequences(sequences: list, test_identities: Sequence[str], test_c
         raise ValueError(f"test_seen_clips must be true or false; got {seen_test!r}")
     if not seen_test and not test_identities:
         raise ValueError("seen_test off needs test identities, or the test split is empty")
-    splits: dict[str, list] = {"train": [], "val": [], "test": []}
+    splits: dict[str, list] = {"train": [], "val": [], "test": [], "spare": []}
     left: list[list] = []  # each training identity's clips, longest first, its test clip taken
     for identity, seqs in sorted(by_identity.items()):
         seqs = sorted(seqs, key=lambda s: (-s.n_frames, s.name))
         if identity in test_identities:
             splits["test"] += seqs[:test_clips]
+            splits["spare"] += seqs[len(seqs) if test_clips is None else test_clips:]
             continue
         if seen_test:
             splits["test"].append(seqs[0])
@@ -506,8 +508,9 @@ def load_mesh_category(folder: str | os.PathLike, test_identities: Sequence[str]
     if not meshes:
         raise ValueError(f"{folder}: no readable sequences")
     mesh_splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test, val_clips=val_clips)
+    spare = len(mesh_splits.pop("spare"))  # no pools: evaluation reads them (run_test_sequences)
     log(f"[data] {folder.name}: {len(meshes)} sequences of {len({m.identity for m in meshes})} identities ("
-        + ", ".join(f"{k} {len(v)}" for k, v in mesh_splits.items()) + ")")
+        + ", ".join(f"{k} {len(v)}" for k, v in mesh_splits.items()) + (f", spare {spare}" if spare else "") + ")")
     def cache_path(seq) -> Path | None:
         digest = hashlib.sha256(seq.vertices.tobytes() + seq.faces.tobytes()).hexdigest()[:16]
         return (Path(cache_dir) / f"mesh-{spec.key()}" / f"{seq.name.replace('/', '--')}-{digest}.npz"

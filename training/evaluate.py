@@ -35,7 +35,7 @@ from canor_core.inference import MESH_EDGE_STEPS, MESH_FIT, MESH_SLOPE, surface_
 from .data import SampleSpec, sdf_frame_mesh
 from .geometry import nearest_parts, winding_inside
 from .metrics import BOX_PAD, CHAMFER_POINTS, IOU_POINTS, chamfer, union_box, union_box_points, volumetric_iou
-from .procedural import CATEGORIES, longest_test_sequences, split_identities
+from .procedural import CATEGORIES, longest_test_sequences, spare_identities, split_identities
 
 METHODS = ("canor", "source_unchanged", "blob_skinning", "keep_my_mesh")
 METHOD_NAMES = {"canor": "CANOR", "source_unchanged": "source unchanged", "blob_skinning": "blob skinning",
@@ -111,10 +111,15 @@ def procedural_test_sequences(category: str, n_identities: int, sequences_per_id
                               limit: int | None = None, split: str = "test") -> list[EvalSequence]:
     """The test split of a procedural category: the five longest sequences of the held-out
     test identities (``procedural.longest_test_sequences``); only the first ``limit`` are built.
-    ``split`` "val": the same of the validation identities."""
+    ``split`` "val": the same of the validation identities; "spare": every sequence of identities
+    past the run's (``procedural.spare_identities``), which no split of the run holds."""
     cat = CATEGORIES[category]
     out = []
-    pairs = longest_test_sequences(category, split_identities(n_identities)[split], sequences_per_identity)
+    if split == "spare":
+        n_seq = sequences_per_identity or cat.n_sequences
+        pairs = [(i, s) for i in spare_identities(n_identities) for s in range(n_seq)]
+    else:
+        pairs = longest_test_sequences(category, split_identities(n_identities)[split], sequences_per_identity)
     for identity, seq in pairs[:limit]:
         n = cat.sequence_spec(identity, seq).n_frames
         n = min(n, max_frames) if max_frames else n
@@ -144,11 +149,13 @@ def mesh_test_sequences(data_dir: str, test_identities, frame_step: int = 1, max
     """The test split of a real category folder (see ``training.data.split_mesh_sequences``,
     which ``val_clips`` is passed to): the meshes only, no training pools; with ``seen_test``
     off only the held-out identities' files are read. ``split`` "val" or "train": those clips
-    instead (every file is read)."""
+    instead (every file is read); "spare": the held-out identities' clips that the test split
+    leaves out (``test_clips``), which nothing trains or tests on (their files only)."""
     from .data import split_mesh_sequences
     from .mesh_io import iter_category
+    held_out_only = split == "spare" or (split == "test" and not seen_test)
     meshes = list(iter_category(data_dir, frame_step, max_frames, log=log,
-                                identities=None if seen_test or split != "test" else set(test_identities)))
+                                identities=set(test_identities) if held_out_only else None))
     splits = split_mesh_sequences(meshes, test_identities, test_clips, seen_test, need_train=False,
                                   val_clips=val_clips)
     out = []
@@ -164,8 +171,9 @@ def card_test_clips(model: str, rigger: Rigger, max_targets: int | None = None, 
                     clips: Sequence[str] | None = None, split: str = "test") -> tuple[list[EvalSequence], int]:
     """The test clips a model's card reports (its first ``limit``; those whose name contains one
     of ``clips``) and the targets a clip: ``max_targets``, else the bundled card's, else 6. For
-    the benchmarks that compare variants on a card's split; ``split`` "val": the run's validation
-    clips instead, to choose a variant by before the test split confirms it. -> (sequences, max_targets)"""
+    the benchmarks that compare variants on a card's split; ``split`` "val", "spare" or "train": the
+    run's validation clips, its held-out identities' other clips or its training clips instead
+    (``run_test_sequences``), to choose a variant by before the test split confirms it. -> (sequences, max_targets)"""
     from canor_core.inference import MODELS_DIR
 
     if max_targets is None:
@@ -182,12 +190,15 @@ def run_test_sequences(train_config: dict, log=print, limit: int | None = None,
     """The held-out test split of a training run, from its ``TrainConfig`` as a dict (what a
     checkpoint's metadata records under "train_config"); its first ``limit`` sequences.
     ``split`` "val": its validation sequences, built the same way (to choose by, unlike test);
-    "train": its training sequences (real data only), for what is fitted after the model."""
-    if split not in ("test", "val", "train"):
-        raise ValueError(f"split must be 'test', 'val' or 'train'; got {split!r}")
+    "train": its training sequences (real data only), for what is fitted after the model;
+    "spare": unseen identities that the test split does not score, to choose an inference
+    setting by: of real data, the held-out identities' clips beyond ``test_clips``; of a
+    procedural category, every sequence of identities past the run's."""
+    if split not in ("test", "val", "train", "spare"):
+        raise ValueError(f"split must be 'test', 'val', 'train' or 'spare'; got {split!r}")
     tc = train_config
     if split == "train" and not tc.get("data_dir"):
-        raise ValueError("the train split is read from real data (a data_dir)")
+        raise ValueError(f"the {split} split is read from real data (a data_dir)")
     if tc.get("data_dir"):
         return mesh_test_sequences(tc["data_dir"], tc.get("test_identities", []), tc.get("frame_step", 1),
                                    tc.get("max_frames"), log=log, test_clips=tc.get("test_clips"),

@@ -324,6 +324,16 @@ def split_identities(n_identities: int, val_fraction: float = 0.1, test_fraction
     return {"train": ids[:-(n_val + n_test)], "val": ids[-(n_val + n_test):-n_test], "test": ids[-n_test:]}
 
 
+SPARE_IDENTITIES = 8  # identities of the spare split: past every identity a run generates
+
+
+def spare_identities(n_identities: int, count: int = SPARE_IDENTITIES) -> list[int]:
+    """Identities a run of ``n_identities`` never generates (the next ``count`` seeds, drawn
+    from the same distribution): a spare split to choose an inference setting on, which
+    neither training, validation nor the test split sees."""
+    return list(range(n_identities, n_identities + count))
+
+
 def longest_test_sequences(category: str, test_ids: list[int], n_sequences: int | None = None,
                    count: int = 5) -> list[tuple[int, int]]:
     """The test split's sequences: the ``count`` longest (paper: the five longest) among
