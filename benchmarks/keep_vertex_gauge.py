@@ -88,14 +88,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("model", help="bundled model name or checkpoint path")
     parser.add_argument("--clips", nargs="*", help="only the clips whose name contains one of these")
     parser.add_argument("--max-targets", type=int, help="targets per clip (default: the card's)")
+    parser.add_argument("--split", choices=("test", "val", "spare", "train"), default="test",
+                        help="the card's test clips, or the run's validation, spare or training clips")
     parser.add_argument("--by-blob", action="store_true", help="the change per blob, not per quantity")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rigger = Rigger.load(args.model)
-    sequences, max_targets = card_test_clips(args.model, rigger, args.max_targets, None, args.clips)
+    sequences, max_targets = card_test_clips(args.model, rigger, args.max_targets, None, args.clips, args.split)
     if not sequences:
-        parser.error("no test clip to measure (see --clips)")
+        parser.error(f"no {args.split} clip to measure (see --clips)")
     print(f"{args.model}: change of the distance to the true surface, keep my mesh - skinning, 1e-4 units; "
           + ("per clip, its mean | per blob" if args.by_blob
              else "per quantity, its fifths of the corrected vertices (low to high)"))
