@@ -16,7 +16,9 @@ conversion itself is not timed). Compare the ratios within one run.
 A bake's one-time setup (loading the rig, the tracker's weights and edge structure, the
 decoded rest surface) is reported apart from the per-frame cost: "s / frame" is the median
 time between two frames of a bake (``api.bake_steps``; a neural remesh's two passes, fitting the
-lattice and meshing, summed), "setup" the rest of the run, writing the cache included.
+lattice and meshing, summed), "setup" the rest of the run, writing the cache included (the run's
+time less its steps, each phase's first step counted as a median one: a phase of uneven steps
+no longer makes it negative).
 """
 
 from __future__ import annotations
@@ -80,7 +82,8 @@ def main(argv=None) -> int:
 
     def per_frame(fn) -> tuple[float, float]:
         """-> (seconds a frame: the median time between two steps of each of the bake's phases,
-        summed over its phases; setup: the rest of the run, writing the cache included)."""
+        summed over its phases; setup: the rest of the run, writing the cache included: what the
+        steps between two stamps did not take, less one median step for each phase's first)."""
         for _ in fn():  # warm-up (model load, first-call allocations)
             pass
         start = time.perf_counter()
@@ -88,11 +91,13 @@ def main(argv=None) -> int:
         for step in fn():
             stamps.setdefault(getattr(step, "phase", api.FRAMES), []).append(time.perf_counter())
         total = time.perf_counter() - start  # after the last frame: writing the cache
-        frame = 0.0
-        for times in stamps.values():
+        frame = spent = 0.0
+        for times in stamps.values():  # each phase has args.frames >= 2 steps
             steps = np.diff(times)
-            frame += float(np.median(steps)) if len(steps) else total
-        return frame, total - args.frames * frame
+            median = float(np.median(steps))
+            frame += median
+            spent += float(steps.sum()) + median  # its steps, the first (before any stamp) as a median one
+        return frame, total - spent
 
     def bake(mode: str):
         return lambda: api.bake_steps(scene, root, 1, args.frames, mode, args.resolution)
