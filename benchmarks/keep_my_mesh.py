@@ -37,7 +37,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from canor_core import Rigger  # noqa: E402
-from training.evaluate import card_test_clips, evaluate_sequence  # noqa: E402
+from training.evaluate import SPLITS, card_test_clips, evaluate_sequence  # noqa: E402
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-targets", type=int, help="targets per clip (default: the card's, else 6)")
     parser.add_argument("--limit", type=int, default=None, help="first N test clips only")
     parser.add_argument("--clips", nargs="*", help="only the clips whose name contains one of these")
-    parser.add_argument("--split", choices=("test", "val", "spare", "train"), default="test",
+    parser.add_argument("--split", choices=SPLITS, default="test",
                         help="the card's test split (default), the run's validation split, the held-out "
                              "identities' other clips (spare) or the training clips (real data), to choose on")
     parser.add_argument("--threads", type=int, default=1)

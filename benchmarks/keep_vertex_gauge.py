@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from canor_core import Rigger  # noqa: E402
 from canor_core.deform import SurfaceTracker, _blob_motions, blend_spread, local_thickness  # noqa: E402
 from canor_core.inference import Normalization, surface_samples  # noqa: E402
-from training.evaluate import card_test_clips, target_frames  # noqa: E402
+from training.evaluate import SPLITS, card_test_clips, target_frames  # noqa: E402
 
 QUANTITIES = ("rest_err", "raw", "resid", "spread", "moved", "logit", "grad", "corr", "strain", "thick")
 
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("model", help="bundled model name or checkpoint path")
     parser.add_argument("--clips", nargs="*", help="only the clips whose name contains one of these")
     parser.add_argument("--max-targets", type=int, help="targets per clip (default: the card's)")
-    parser.add_argument("--split", choices=("test", "val", "spare", "train"), default="test",
+    parser.add_argument("--split", choices=SPLITS, default="test",
                         help="the card's test clips, or the run's validation, spare or training clips")
     parser.add_argument("--by-blob", action="store_true", help="the change per blob, not per quantity")
     parser.add_argument("--threads", type=int, default=1)

@@ -38,6 +38,7 @@ from .metrics import BOX_PAD, CHAMFER_POINTS, IOU_POINTS, chamfer, union_box, un
 from .procedural import CATEGORIES, longest_test_sequences, spare_identities, split_identities
 
 METHODS = ("canor", "source_unchanged", "blob_skinning", "keep_my_mesh")
+SPLITS = ("test", "val", "train", "spare")  # what run_test_sequences builds
 METHOD_NAMES = {"canor": "CANOR", "source_unchanged": "source unchanged", "blob_skinning": "blob skinning",
                 "keep_my_mesh": "keep my mesh"}
 METRICS = ("iou", "cd_l1", "cd_l2")
@@ -194,8 +195,8 @@ def run_test_sequences(train_config: dict, log=print, limit: int | None = None,
     "spare": unseen identities that the test split does not score, to choose an inference
     setting by: of real data, the held-out identities' clips beyond ``test_clips``; of a
     procedural category, every sequence of identities past the run's."""
-    if split not in ("test", "val", "train", "spare"):
-        raise ValueError(f"split must be 'test', 'val', 'train' or 'spare'; got {split!r}")
+    if split not in SPLITS:
+        raise ValueError(f"split must be {', '.join(map(repr, SPLITS[:-1]))} or {SPLITS[-1]!r}; got {split!r}")
     tc = train_config
     if split == "train" and not tc.get("data_dir"):
         raise ValueError(f"the {split} split is read from real data (a data_dir)")
